@@ -1,0 +1,36 @@
+# The two commands a new user runs: `make test` and `make reproduce`.
+# Each does its own set-up: a local .venv with the pinned versions of constraints.txt.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install test lint lock bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+# Tests run on 2 workers (CI has 2 cores); each test has a timeout (pyproject.toml).
+test: install
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+lint: install
+	$(BIN)/ruff check artjax envs tests benchmarks
+
+# Regenerate the pins from the current environment (after changing dependencies).
+lock: install
+	$(BIN)/pip freeze --exclude-editable > constraints.txt.new
+	{ echo '# Pinned versions the test suite passed with (pip freeze of a fresh `make install`).'; \
+	  echo '# `make install` applies them with `pip -c constraints.txt`; regenerate with `make lock`.'; \
+	  cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
+
+bench: install
+	$(BIN)/python benchmarks/env_throughput.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache
