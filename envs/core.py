@@ -1,0 +1,142 @@
+"""The environment protocol every artjax environment follows (gymnax-1.0 shaped).
+
+An environment object holds only static structure (layout, sizes); everything a task may
+vary (reward weights, goal, step limit) lives in a `params` pytree, so a source and a
+target task are two params values of one environment and a reward sweep is a `vmap` over
+params. All methods are pure functions of their arguments: jittable and vmappable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+# Keys every env's `info` carries, besides its own episode statistics.
+EPISODE_KEYS = ("episode_return", "episode_length")
+
+
+class Environment:
+    """Base class: subclasses implement `reset_env`, `step_env`, `action_mask` and the tasks.
+
+    Contract for subclasses:
+      * `reset_env(key, params) -> (obs, state)`; the state is a `flax.struct` dataclass with
+        int32 `time` (steps taken in the episode) and float32 `episode_return` fields.
+      * `step_env(key, state, action, params) -> (obs, state, events, terminated, truncated,
+        stats)` for one step without reset; `state.time` already incremented; `stats` maps each
+        name of `stat_names` to the episode statistic as it stands after this step.
+      * `reward(events, state, params) -> float32`: the reward of this step's events, where
+        `state` is the post-step state (for time decay).
+    The base class adds the reward, the episode bookkeeping and the same-step auto-reset.
+    """
+
+    name: str = "env"
+    num_actions: int
+    observation_shape: tuple[int, ...]
+    observation_dtype: Any = jnp.uint8
+    observation_low: int | float = 0
+    observation_high: int | float = 255
+    event_names: tuple[str, ...] = ()
+    stat_names: tuple[str, ...] = ()
+    default_task: str = "target"
+    has_action_mask: bool = False
+
+    # --- tasks -------------------------------------------------------------------------
+    def _tasks(self) -> Mapping[str, Any]:
+        raise NotImplementedError
+
+    def task_names(self) -> tuple[str, ...]:
+        """Names accepted by `task`."""
+        return tuple(self._tasks())
+
+    def task(self, name: str):
+        """The params pytree of a named task (the reward weights, goal and step limit)."""
+        tasks = self._tasks()
+        if name not in tasks:
+            raise ValueError(
+                f"unknown task {name!r} for env {self.name!r}; known tasks: "
+                f"{', '.join(tasks)}"
+            )
+        return tasks[name]
+
+    @property
+    def default_params(self):
+        """The student's target task."""
+        return self.task(self.default_task)
+
+    # --- subclass hooks ----------------------------------------------------------------
+    def reset_env(self, key: jax.Array, params):
+        raise NotImplementedError
+
+    def step_env(self, key: jax.Array, state, action: jax.Array, params):
+        raise NotImplementedError
+
+    def reward(self, events: jax.Array, state, params) -> jax.Array:
+        return jnp.dot(events, params.reward_weights)
+
+    def action_mask(self, state, params) -> jax.Array:
+        """Legal actions of `state` as a bool vector (all True where the env has no mask)."""
+        return jnp.ones((self.num_actions,), dtype=bool)
+
+    def render(self, state) -> jax.Array:
+        raise NotImplementedError(f"{self.name} has no renderer")
+
+    # --- public API --------------------------------------------------------------------
+    def reset(self, key: jax.Array, params=None):
+        """Start an episode: `(obs, state)`."""
+        params = self.default_params if params is None else params
+        return self.reset_env(key, params)
+
+    def transition(self, key: jax.Array, state, action: jax.Array, params=None):
+        """One step without auto-reset (what a single gymnasium env does).
+
+        Returns `(obs, state, reward, terminated, truncated, info)`; `info` holds `events`,
+        `action_mask` of the returned state, and the episode statistics as they stand.
+        """
+        params = self.default_params if params is None else params
+        action = jnp.asarray(action, dtype=jnp.int32)
+        obs, new_state, events, terminated, truncated, stats = self.step_env(
+            key, state, action, params
+        )
+        reward = self.reward(events, new_state, params).astype(jnp.float32)
+        new_state = new_state.replace(episode_return=state.episode_return + reward)
+        info = {
+            "events": events.astype(jnp.float32),
+            "action_mask": self.action_mask(new_state, params),
+            "episode_return": new_state.episode_return,
+            "episode_length": new_state.time,
+            **stats,
+        }
+        return obs, new_state, reward, terminated, truncated, info
+
+    def step(self, key: jax.Array, state, action: jax.Array, params=None):
+        """One step with same-step auto-reset.
+
+        When the episode ends (`terminated | truncated`), the returned `obs` and `state`
+        are those of a fresh episode; `info["final_obs"]` is the observation that ended the
+        episode (equal to `obs` otherwise), for bootstrapping truncations.
+        `info["episode_done"]` marks the steps that ended an episode; the episode statistics
+        (`episode_return`, `episode_length` and the env's `stat_names`) hold that episode's
+        values there and 0 elsewhere, so `sum(stat) / sum(episode_done)` is a mean over
+        completed episodes. `info["action_mask"]` is the mask of the returned `obs`.
+        """
+        params = self.default_params if params is None else params
+        key_step, key_reset = jax.random.split(key)
+        obs_end, state_end, reward, terminated, truncated, info = self.transition(
+            key_step, state, action, params
+        )
+        obs_new, state_new = self.reset_env(key_reset, params)
+        done = jnp.logical_or(terminated, truncated)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_new, state_end)
+        obs = jnp.where(done, obs_new, obs_end)
+        for k in (*EPISODE_KEYS, *self.stat_names):
+            info[k] = jnp.where(done, info[k], jnp.zeros_like(info[k]))
+        info["action_mask"] = self.action_mask(state, params)
+        info["final_obs"] = obs_end
+        info["episode_done"] = done
+        return obs, state, reward, terminated, truncated, info
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
