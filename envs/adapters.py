@@ -42,7 +42,12 @@ def _seed_key(seed: int | None) -> jax.Array:
 
 
 def _check_action(space: spaces.Space, action) -> None:
-    if not space.contains(np.asarray(action, dtype=np.int64).reshape(space.shape)):
+    """Integers inside the action space pass; anything else is a ValueError saying why."""
+    arr = np.asarray(action)
+    ok = arr.dtype.kind in "iu" and arr.shape == space.shape
+    if ok:
+        ok = space.contains(arr.astype(np.int64))
+    if not ok:
         raise ValueError(
             f"invalid action {action!r}: expected an integer in [0, {space.n})"
             if isinstance(space, spaces.Discrete)

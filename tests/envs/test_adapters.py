@@ -1,0 +1,64 @@
+"""gymnasium adapters: check_env, invalid actions, the vector env's auto-reset."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import envs
+
+
+@pytest.mark.parametrize("name", ["usar", "navigation"])
+def test_check_env(name):
+    env = envs.to_gymnasium(envs.make(name), seed=0)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=1)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.uint8
+    assert info["action_mask"].shape == (7,)
+    frame = envs.to_gymnasium(envs.make(name), render_mode="rgb_array")
+    frame.reset(seed=0)
+    assert frame.render().ndim == 3
+
+
+def test_same_seed_same_episode():
+    a = envs.to_gymnasium(envs.make("usar"))
+    b = envs.to_gymnasium(envs.make("usar"))
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    np.testing.assert_array_equal(oa, ob)
+    for _ in range(20):
+        ra = a.step(1)
+        rb = b.step(1)
+        np.testing.assert_array_equal(ra[0], rb[0])
+
+
+@pytest.mark.parametrize("bad", [7, -1, 2.5, "left"])
+def test_invalid_action_is_a_clear_error(bad):
+    env = envs.to_gymnasium(envs.make("usar"), seed=0)
+    env.reset()
+    with pytest.raises(ValueError, match=r"invalid action .*\[0, 7\)"):
+        env.step(bad)
+
+
+def test_step_before_reset():
+    with pytest.raises(RuntimeError, match="reset"):
+        envs.to_gymnasium(envs.make("usar")).step(0)
+
+
+def test_vector_env_autoresets_in_the_same_step():
+    venv = envs.to_gymnasium_vector(envs.make("navigation"), num_envs=16, seed=0)
+    obs, info = venv.reset(seed=0)
+    assert obs.shape == (16, 12, 12, 3) and info["action_mask"].shape == (16, 7)
+    rng = np.random.default_rng(0)
+    ended = 0
+    for _ in range(250):
+        mask = info["action_mask"].astype(bool)
+        actions = np.array([rng.choice(np.nonzero(m)[0]) for m in mask])
+        obs, rew, term, trunc, info = venv.step(actions)
+        done = term | trunc
+        ended += done.sum()
+        # A fresh episode starts in the same step; final_obs is the ending observation.
+        assert (info["episode_length"][done] > 0).all()
+        assert (info["final_obs"][~done] == obs[~done]).all()
+    assert ended >= 16
+    with pytest.raises(ValueError, match="invalid actions"):
+        venv.step(np.full(16, 9))
