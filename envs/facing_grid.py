@@ -48,17 +48,26 @@ def front_cell(pos: jax.Array, direction: jax.Array) -> jax.Array:
     return pos + DIR_VEC[direction]
 
 
-def cell_mask(width: int, height: int, pos: jax.Array) -> jax.Array:
-    """(W, H) bool one-hot of a cell: a compare instead of a scatter (cheap under vmap)."""
-    xs = jnp.arange(width)[:, None]
-    ys = jnp.arange(height)[None, :]
-    return (xs == pos[0]) & (ys == pos[1])
+def encode(
+    base: jax.Array,
+    object_cells: jax.Array,
+    object_codes: jax.Array,
+    agent_pos: jax.Array,
+    agent_dir: jax.Array,
+) -> jax.Array:
+    """The full-grid encoding: static codes, then objects, then the agent on top.
 
-
-def paint(codes: jax.Array, where: jax.Array, code) -> jax.Array:
-    """Overwrite the cells of a (W, H) bool mask with a 3-vector of codes."""
-    code = jnp.asarray(code, dtype=codes.dtype)
-    return jnp.where(where[..., None], code, codes)
+    `object_cells` (k, 2) must be distinct cells (rubble and victim never share one); the
+    agent is written last, so it hides whatever it stands on, as in MiniGrid. Two flat
+    scatters were about 3x cheaper under `vmap` than painting with whole-grid selects.
+    """
+    w, h, c = base.shape
+    flat = base.reshape(w * h, c)
+    if object_cells.shape[0]:
+        ids = object_cells[:, 0] * h + object_cells[:, 1]
+        flat = flat.at[ids].set(object_codes.astype(base.dtype), unique_indices=True)
+    flat = flat.at[agent_pos[0] * h + agent_pos[1]].set(agent_code(agent_dir))
+    return flat.reshape(w, h, c)
 
 
 def agent_code(direction: jax.Array) -> jax.Array:

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs import facing_grid as fg
+from envs import sampling
 from envs.core import Environment
 from envs.room_layout import WALL, parse_room_config
 
@@ -71,11 +72,10 @@ class Navigation(Environment):
         return self._task_table
 
     def reset_env(self, key, params):
-        k_cell, k_dir = jax.random.split(key)
-        cell = jax.random.randint(k_cell, (), 0, self._cells.shape[0])
+        bits = sampling.draw_bits(key, 2)
         state = NavigationState(
-            agent_pos=self._cells[cell],
-            agent_dir=jax.random.randint(k_dir, (), 0, 4),
+            agent_pos=self._cells[sampling.below(bits[0], self._cells.shape[0])],
+            agent_dir=sampling.below(bits[1], 4),
             goal_pos=jnp.asarray(params.goal_pos, dtype=jnp.int32),
             time=jnp.int32(0),
             episode_return=jnp.float32(0.0),
@@ -106,9 +106,13 @@ class Navigation(Environment):
         return fg.minigrid_mask(self._walls[front[0], front[1]], jnp.bool_(False))
 
     def observe(self, state) -> jax.Array:
-        w, h, _ = self.observation_shape
-        codes = fg.paint(self._base, fg.cell_mask(w, h, state.goal_pos), fg.CODE_GOAL)
-        return fg.paint(codes, fg.cell_mask(w, h, state.agent_pos), fg.agent_code(state.agent_dir))
+        return fg.encode(
+            self._base,
+            state.goal_pos[None],
+            jnp.array([fg.CODE_GOAL], jnp.uint8),
+            state.agent_pos,
+            state.agent_dir,
+        )
 
     def render(self, state, tile: int = 12) -> jax.Array:
         return fg.render_codes(self.observe(state), tile)

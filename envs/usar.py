@@ -19,6 +19,7 @@ import numpy as np
 from flax import struct
 
 from envs import facing_grid as fg
+from envs import sampling
 from envs.core import Environment
 from envs.room_layout import WALL, RoomLayout, parse_room_config
 
@@ -101,37 +102,34 @@ class USAR(Environment):
 
     # --- reset -------------------------------------------------------------------------
     def reset_env(self, key, params):
-        k_block, k_cell, k_dir, k_rblocks, k_rcells, k_vblock, k_vcell = jax.random.split(key, 7)
-        nb, ncell = self.layout.num_blocks, self.layout.room_size**2
-        block = jax.random.randint(k_block, (), 0, nb)
-        cell = jax.random.randint(k_cell, (), 0, ncell)
-        agent_pos = self._block_cells[block, cell]
-        agent_dir = jax.random.randint(k_dir, (), 0, 4)
+        nb, ncell, r = self.layout.num_blocks, self.layout.room_size**2, self.num_rubble
+        # One bulk draw: agent block, cell, direction; victim block, cell; rubble cells;
+        # then one word per block to pick the rubble blocks.
+        bits = sampling.draw_bits(key, 5 + r + nb)
+        agent_pos = self._block_cells[sampling.below(bits[0], nb), sampling.below(bits[1], ncell)]
+        agent_dir = sampling.below(bits[2], 4)
 
         def not_agent(cells):  # (..., n, 2) -> (..., n) bool
             return ~jnp.all(cells == agent_pos, axis=-1)
 
         # Rubble: distinct blocks, a uniform allowed cell in each (not on the agent).
-        r_blocks = jax.random.permutation(k_rblocks, nb)[: self.num_rubble]
+        r_blocks = sampling.distinct_subset(bits[5 + r :], r)
         r_cells = self._block_cells[r_blocks]  # (R, n, 2)
         r_ok = self._object_ok[r_blocks] & not_agent(r_cells)
-        r_idx = jax.random.categorical(
-            k_rcells, jnp.where(r_ok, 0.0, -jnp.inf), axis=-1, shape=(self.num_rubble,)
-        )
+        r_idx = sampling.choose_valid(bits[5 : 5 + r], r_ok)
         rubble_pos = jnp.take_along_axis(r_cells, r_idx[:, None, None], axis=1)[:, 0]
 
         # Victim: any block, independently; not on the agent or on rubble.
-        v_block = jax.random.randint(k_vblock, (), 0, nb)
+        v_block = sampling.below(bits[3], nb)
         v_cells = self._block_cells[v_block]  # (n, 2)
         on_rubble = jnp.any(jnp.all(v_cells[:, None] == rubble_pos[None], axis=-1), axis=-1)
         v_ok = self._object_ok[v_block] & not_agent(v_cells) & ~on_rubble
-        v_idx = jax.random.categorical(k_vcell, jnp.where(v_ok, 0.0, -jnp.inf))
         state = USARState(
             agent_pos=agent_pos,
             agent_dir=agent_dir,
             rubble_pos=rubble_pos.astype(jnp.int32),
-            rubble_present=jnp.ones((self.num_rubble,), dtype=bool),
-            victim_pos=v_cells[v_idx],
+            rubble_present=jnp.ones((r,), dtype=bool),
+            victim_pos=v_cells[sampling.choose_valid(bits[4], v_ok)],
             time=jnp.int32(0),
             episode_return=jnp.float32(0.0),
         )
@@ -179,17 +177,14 @@ class USAR(Environment):
     # --- observation -------------------------------------------------------------------
     def observe(self, state) -> jax.Array:
         """The MiniGrid full-grid encoding (W, H, 3) uint8 of a state."""
-        w, h, _ = self.observation_shape
-        codes = self._base
-        for i in range(self.num_rubble):
-            at = fg.cell_mask(w, h, state.rubble_pos[i])
-            code = jnp.where(
-                state.rubble_present[i], jnp.array(fg.CODE_RUBBLE), jnp.array(fg.CODE_FLOOR)
-            )
-            codes = fg.paint(codes, at, code)
-        codes = fg.paint(codes, fg.cell_mask(w, h, state.victim_pos), fg.CODE_GOAL)
-        codes = fg.paint(codes, fg.cell_mask(w, h, state.agent_pos), fg.agent_code(state.agent_dir))
-        return codes
+        rubble_codes = jnp.where(
+            state.rubble_present[:, None],
+            jnp.array(fg.CODE_RUBBLE, jnp.uint8),
+            jnp.array(fg.CODE_FLOOR, jnp.uint8),
+        )
+        cells = jnp.concatenate([state.rubble_pos, state.victim_pos[None]])
+        codes = jnp.concatenate([rubble_codes, jnp.array([fg.CODE_GOAL], jnp.uint8)])
+        return fg.encode(self._base, cells, codes, state.agent_pos, state.agent_dir)
 
     def render(self, state, tile: int = 12) -> jax.Array:
         return fg.render_codes(self.observe(state), tile)

@@ -1,0 +1,152 @@
+"""Environment steps per second: the JAX envs vs a plain NumPy + gymnasium USAR.
+
+Each env runs `--steps` steps of uniformly random legal actions at each batch size, inside
+one jitted `lax.scan` over a `vmap` of `env.step` (auto-reset included). Compile time is
+reported separately; throughput is the median of `--repeats` timed runs. The peer is
+`benchmarks/peers/usar_numpy.py` in gymnasium's SyncVectorEnv, timed the same way, side by
+side in the same process.
+
+    python benchmarks/env_throughput.py                 # all envs, 64..4096
+    python benchmarks/env_throughput.py --envs usar --sizes 1024 --markdown
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402
+from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
+
+
+def jax_runner(env, params, num_envs: int, num_steps: int):
+    """A jitted `key -> total reward` playing random legal actions for num_steps."""
+
+    def body(carry, key):
+        state, mask, total = carry
+        k_act, k_env = jax.random.split(key)
+        action = jax.random.categorical(k_act, jnp.where(mask, 0.0, -jnp.inf))
+        _, state, reward, _, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, num_envs), state, action, params
+        )
+        return (state, info["action_mask"], total + reward.sum()), None
+
+    @jax.jit
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, num_envs), params)
+        mask = jax.vmap(env.action_mask, in_axes=(0, None))(state, params)
+        (_, _, total), _ = jax.lax.scan(
+            body, (state, mask, jnp.float32(0)), jax.random.split(k1, num_steps)
+        )
+        return total
+
+    return run
+
+
+def time_jax(env_name: str, num_envs: int, num_steps: int, repeats: int) -> dict:
+    env = envs.make(env_name)
+    run = jax_runner(env, env.default_params, num_envs, num_steps)
+    t0 = time.perf_counter()
+    run(jax.random.key(0)).block_until_ready()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        run(jax.random.key(i + 1)).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return {
+        "impl": "jax",
+        "env": env_name,
+        "num_envs": num_envs,
+        "steps_per_s": num_envs * num_steps / statistics.median(times),
+        "compile_s": compile_s,
+    }
+
+
+def time_numpy(num_envs: int, num_steps: int, repeats: int) -> dict:
+    venv = make_vector(num_envs, seed=0)
+    rng = np.random.default_rng(0)
+    _, info = venv.reset(seed=0)
+    mask = info["action_mask"]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(num_steps):
+            actions = np.argmax(rng.random(mask.shape) * mask, axis=1)
+            _, _, _, _, info = venv.step(actions)
+            mask = info["action_mask"]
+        times.append(time.perf_counter() - t0)
+    venv.close()
+    return {
+        "impl": "numpy+gymnasium",
+        "env": "usar",
+        "num_envs": num_envs,
+        "steps_per_s": num_envs * num_steps / statistics.median(times),
+        "compile_s": 0.0,
+    }
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (
+        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"jax {jax.__version__}, numpy {np.__version__}, backend {jax.default_backend()}"
+    )
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--envs", default="usar,usar10,navigation")
+    ap.add_argument("--sizes", default="64,256,1024,4096")
+    ap.add_argument("--steps", type=int, default=200, help="steps per timed run (JAX)")
+    ap.add_argument("--peer-steps", type=int, default=20, help="steps per timed run (NumPy)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", type=Path, help="also write the rows here")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rows = []
+    print(f"machine: {machine()}")
+    print(f"{'impl':>16} {'env':>11} {'envs':>6} {'steps/s':>12} {'compile s':>10} {'vs numpy':>9}")
+    for n in sizes:
+        peer = None
+        if "usar" in args.envs.split(","):
+            peer = time_numpy(n, args.peer_steps, args.repeats)
+            rows.append(peer)
+            print(f"{peer['impl']:>16} {'usar':>11} {n:>6} {peer['steps_per_s']:>12,.0f}")
+        for name in args.envs.split(","):
+            row = time_jax(name, n, args.steps, args.repeats)
+            if peer is not None and name == "usar":
+                row["ratio_vs_numpy"] = row["steps_per_s"] / peer["steps_per_s"]
+            rows.append(row)
+            ratio = f"{row['ratio_vs_numpy']:.1f}x" if "ratio_vs_numpy" in row else ""
+            print(
+                f"{'jax':>16} {name:>11} {n:>6} {row['steps_per_s']:>12,.0f} "
+                f"{row['compile_s']:>10.2f} {ratio:>9}"
+            )
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
