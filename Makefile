@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint lock bench clean
+.PHONY: install test reproduce lint lock bench clean
 
 install: $(STAMP)
 
@@ -18,6 +18,10 @@ $(STAMP): pyproject.toml constraints.txt
 # Tests run on 2 workers (CI has 2 cores); each test has a timeout (pyproject.toml).
 test: install
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# The main job at a CPU-friendly scale: every part of the paper that exists so far.
+reproduce: install
+	$(BIN)/artjax reproduce --scale cpu --out results
 
 lint: install
 	$(BIN)/ruff check artjax envs tests benchmarks

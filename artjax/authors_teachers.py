@@ -40,8 +40,9 @@ def load(name: str, directory: str | Path | None = None) -> tuple[dict, dict]:
     if not spec_path.exists() or not arr_path.exists():
         known = sorted(p.stem for p in directory.glob("*.json")) if directory.is_dir() else []
         raise FileNotFoundError(
-            f"authors' policy {name!r} not found in {directory} (known: {', '.join(known) or 'none'});"
-            " set ARTJAX_AUTHORS_TEACHERS to the folder holding NAME.json and NAME.npz"
+            f"authors' policy {name!r} not found in {directory} "
+            f"(known: {', '.join(known) or 'none'}); set ARTJAX_AUTHORS_TEACHERS to the "
+            "folder holding NAME.json and NAME.npz"
         )
     spec = json.loads(spec_path.read_text())
     with np.load(arr_path) as data:
@@ -89,12 +90,25 @@ def make_policy(spec: dict, arrays: dict):
             x = jnp.transpose(x, spec["input"]["to_nchw"])
         return x
 
-    def apply(obs, mask=None):
-        x = to_input(obs)
-        logits = _run_layers(spec["policy"], arrays, x)
-        value = _run_layers(spec["value"], arrays, x)[:, 0]
+    def logits_fn(obs, mask=None):
+        logits = _run_layers(spec["policy"], arrays, to_input(obs))
         if mask is not None and spec.get("action_masking", False):
             logits = logits + jnp.maximum(jnp.log(mask.astype(jnp.float32)), FLOAT_MIN)
-        return logits, value
+        return logits
 
+    def apply(obs, mask=None):
+        value = _run_layers(spec["value"], arrays, to_input(obs))[:, 0]
+        return logits_fn(obs, mask), value
+
+    apply.logits = logits_fn
     return apply
+
+
+def make_sampler(name: str, directory: str | Path | None = None):
+    """`policy(key, obs, mask) -> actions`, sampling the shipped policy (its critic unused)."""
+    logits_fn = make_policy(*load(name, directory)).logits
+
+    def policy(key, obs, mask):
+        return jax.random.categorical(key, logits_fn(obs, mask))
+
+    return policy

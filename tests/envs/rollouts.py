@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _runner(env, num_envs: int, num_steps: int):
     """One compiled player per (env, sizes): tests that share sizes share the compile."""
 

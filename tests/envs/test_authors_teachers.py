@@ -20,19 +20,9 @@ if not authors_teachers.default_dir().is_dir():
                 allow_module_level=True)
 
 
-def _sampler(name):
-    apply = authors_teachers.make_policy(*authors_teachers.load(name))
-
-    def policy(key, obs, mask):
-        logits, _ = apply(obs, mask)
-        return jax.random.categorical(key, logits)
-
-    return policy
-
-
 def _evaluate(env_name, policy_name, task, n):
     env = envs.make(env_name)
-    stats = evaluate_policy(env, env.task(task), _sampler(policy_name), jax.random.key(0), n)
+    stats = evaluate_policy(env, env.task(task), authors_teachers.make_sampler(policy_name), jax.random.key(0), n)
     return summarise(stats)
 
 

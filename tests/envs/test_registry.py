@@ -33,7 +33,8 @@ def test_tasks():
 
 def test_params_are_pytrees_that_stack():
     env = envs.make("usar")
-    both = jax.tree.map(lambda a, b: jax.numpy.stack([a, b]), env.task("source"), env.task("target"))
+    src, tgt = env.task("source"), env.task("target")
+    both = jax.tree.map(lambda a, b: jax.numpy.stack([a, b]), src, tgt)
     assert both.reward_weights.shape == (2, 2)
     assert float(env.task("target").reward_weights[0]) == 0.5
     assert float(env.task("source").reward_weights[0]) == 0.0

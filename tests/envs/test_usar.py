@@ -51,8 +51,10 @@ def test_reset_placement_rules():
     i = np.arange(len(obs))
     np.testing.assert_array_equal(obs[i, agent[:, 0], agent[:, 1]], np.stack(
         [np.full(len(i), 10), np.zeros(len(i)), st.agent_dir], -1))
-    np.testing.assert_array_equal(obs[i, rubble[:, 0], rubble[:, 1]], np.tile([6, 0, 0], (len(i), 1)))
-    np.testing.assert_array_equal(obs[i, victim[:, 0], victim[:, 1]], np.tile([8, 1, 0], (len(i), 1)))
+    rubble_codes = obs[i, rubble[:, 0], rubble[:, 1]]
+    victim_codes = obs[i, victim[:, 0], victim[:, 1]]
+    np.testing.assert_array_equal(rubble_codes, np.tile([6, 0, 0], (len(i), 1)))
+    np.testing.assert_array_equal(victim_codes, np.tile([8, 1, 0], (len(i), 1)))
 
 
 def test_ten_rubble_in_distinct_blocks():

@@ -1,0 +1,5 @@
+import sys
+
+from artjax.cli import main
+
+sys.exit(main())
