@@ -1,7 +1,14 @@
 """The `artjax` command line (also `python -m artjax`).
 
-    artjax reproduce --scale cpu --out results/    # every part of the paper that exists so far
+    artjax train --env navigation --task target --seeds 5 --total-steps 300000 --out runs/nav
+    artjax train --resume runs/nav                # continue a stopped run
+    artjax evaluate runs/nav --episodes 1000      # eval.json: statistics per seed, aggregated
+    artjax reproduce --scale cpu --out results/   # every part of the paper that exists so far
     artjax envs                                   # the environments and their tasks
+
+`train` takes every field of `artjax.config.RunConfig` as a flag, generated from the
+dataclasses (`--seeds 5`, `--ppo.lr 3e-4`, `--ppo.network.hidden "[128, 128]"`); the
+precedence is env preset < `--config FILE` < flags.
 """
 
 from __future__ import annotations
@@ -49,12 +56,93 @@ def cmd_reproduce(args) -> int:
             continue
         if part == "teachers":
             print("[teachers] the authors' shipped policies in our environments")
-            reference.run(out, episodes=scale["episodes"])
+            reference.run(out, episodes=scale["episodes"], log=lambda s: print(s, flush=True))
             print(f"[teachers] wrote {out / 'authors_teachers.md'}")
     missing = [p for p in PLANNED if p not in only]
     if missing and not args.only:
         print(f"not available yet: {', '.join(missing)}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def _config_flags(ap: argparse.ArgumentParser, cls, prefix: str = "") -> list[str]:
+    """Add one `--a.b` flag per (nested) dataclass field; returns the dotted names."""
+    import dataclasses
+
+    names = []
+    default = cls()
+    for f in dataclasses.fields(cls):
+        value = getattr(default, f.name)
+        dotted = prefix + f.name
+        if dataclasses.is_dataclass(value):
+            names += _config_flags(ap, type(value), dotted + ".")
+            continue
+        opts = ["--" + dotted]
+        if "_" in dotted:
+            opts.append("--" + dotted.replace("_", "-"))
+        ap.add_argument(*opts, dest="cfg:" + dotted, default=None,
+                        metavar=type(value).__name__.upper(), help=f"(default {value!r})")
+        names.append(dotted)
+    return names
+
+
+def _train_config(args):
+    from artjax import config as C
+
+    flags = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
+    env = flags.get("env") or (C.load(args.config).env if args.config else "navigation")
+    cfg = C.preset(env) if env in ("navigation", "usar", "usar10") else C.RunConfig(env=env)
+    if args.config:
+        cfg = C.override(cfg, _flatten(C.to_dict(C.load(args.config))))
+    return C.validate(C.override(cfg, flags))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def cmd_train(args) -> int:
+    from artjax import config as C
+    from artjax import runner
+
+    try:
+        if args.resume:
+            cfg = C.validate(C.load(Path(args.resume) / "config.json"))
+        else:
+            cfg = _train_config(args)
+    except C.ConfigError as e:
+        raise SystemExit(f"artjax train: bad config: {e}") from None
+    _enable_compile_cache()
+    print(f"artjax train: {cfg.env}/{cfg.task}, method {cfg.method}, {cfg.seeds} seed(s), "
+          f"{cfg.total_steps:,} steps -> {cfg.out}", flush=True)
+    try:
+        runner.run(cfg, resume=bool(args.resume))
+    except runner.RunError as e:
+        raise SystemExit(f"artjax train: {e}") from None
+    except KeyboardInterrupt:
+        return 130
+    print(f"done: {cfg.out}/metrics.jsonl, checkpoints in {cfg.out}/checkpoints", flush=True)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from artjax import evaluate, runner
+
+    if args.episodes <= 0:
+        raise SystemExit("artjax evaluate: --episodes must be positive")
+    try:
+        result = evaluate.evaluate_run(args.run_dir, args.episodes, seed=args.seed)
+    except runner.RunError as e:
+        raise SystemExit(f"artjax evaluate: {e}") from None
+    agg = result["aggregate"]
+    print(", ".join(f"{k} {v:.3f}" for k, v in agg.items() if not k.endswith("_se")))
+    print(f"wrote {Path(args.run_dir) / 'eval.json'}")
     return 0
 
 
@@ -77,6 +165,18 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="results")
     rp.add_argument("--only", default="", help=f"comma-separated parts of {PARTS + PLANNED}")
     rp.set_defaults(func=cmd_reproduce)
+    tp = sub.add_parser("train", help="train PPO students (and teachers) over seeds")
+    tp.add_argument("--config", help="a config.json to start from")
+    tp.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run")
+    from artjax.config import RunConfig
+
+    _config_flags(tp, RunConfig)
+    tp.set_defaults(func=cmd_train)
+    vp = sub.add_parser("evaluate", help="evaluate a run's final policies")
+    vp.add_argument("run_dir")
+    vp.add_argument("--episodes", type=int, default=1000)
+    vp.add_argument("--seed", type=int, default=12345)
+    vp.set_defaults(func=cmd_evaluate)
     ep = sub.add_parser("envs", help="list environments and tasks")
     ep.set_defaults(func=cmd_envs)
     return ap

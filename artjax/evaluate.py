@@ -70,3 +70,34 @@ def summarise(stats: dict[str, np.ndarray]) -> dict[str, float]:
         out[k] = float(v.mean())
         out[k + "_se"] = float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
     return out
+
+
+def evaluate_run(run_dir, episodes: int, seed: int = 12345) -> dict:
+    """Evaluate each seed's final policy of a run (sampled actions); write `eval.json`."""
+    import json
+    from pathlib import Path
+
+    from artjax.runner import load_run
+
+    cfg, trainer, env, state = load_run(run_dir)
+    params_env = env.task(cfg.task)
+    per_seed = {}
+    for i in range(cfg.seeds):
+        net_params = jax.tree.map(lambda x, i=i: x[i], state.params)
+
+        def policy(key, obs, mask, net_params=net_params):
+            logits, _ = trainer.network.apply(net_params, obs, mask)
+            return jax.random.categorical(key, logits)
+
+        stats = evaluate_policy(env, params_env, policy, jax.random.PRNGKey(seed + i), episodes)
+        per_seed[str(cfg.seed + i)] = summarise(stats)
+    keys = next(iter(per_seed.values())).keys()
+    means = {k: [s[k] for s in per_seed.values()] for k in keys if not k.endswith("_se")}
+    aggregate = {}
+    for k, v in means.items():
+        aggregate[k] = float(np.mean(v))
+        aggregate[k + "_se"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+    result = {"env": cfg.env, "task": cfg.task, "episodes": episodes, "per_seed": per_seed,
+              "aggregate": aggregate}
+    Path(run_dir, "eval.json").write_text(json.dumps(result, indent=1))
+    return result

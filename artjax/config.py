@@ -1,0 +1,268 @@
+"""Run configuration: frozen dataclasses, presets from SPEC.md, validation, JSON round trip.
+
+Everything is validated on the host before anything compiles, with errors that name the
+field and the fix. Schedules are piecewise-linear in environment steps, as RLlib's
+`lr_schedule` (`((0, 2e-3), (3_000_000, 1e-4))`); an empty schedule means constant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+METHODS = ("no_advice",)
+NETWORKS = ("mlp", "cnn", "authors_cnn")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Actor and critic towers (separate, as the authors' `critic_share_layers: False`).
+
+    `mlp`: dense layers of `hidden` on the flattened float observation.
+    `cnn`: `conv_channels` 2x2 convolutions (stride 1), then dense `hidden`.
+    `authors_cnn`: the authors' 32-64-128 2x2 CNN with a 2x2 max-pool after the first.
+    `one_hot`: one-hot the object channel of grid observations (`num_codes` codes) instead of
+    feeding raw integer codes.
+    """
+
+    kind: str = "mlp"
+    hidden: tuple[int, ...] = (64, 64)
+    conv_channels: tuple[int, ...] = (16, 32)
+    one_hot: bool = False
+    num_codes: int = 11
+    activation: str = "tanh"
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO as RLlib runs it (adaptive KL penalty, clipped squared value loss)."""
+
+    lr: float = 3e-4
+    lr_schedule: tuple[tuple[int, float], ...] = ()
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    vf_clip: float = 10.0
+    vf_coef: float = 0.5
+    entropy_coef: float = 0.01
+    entropy_schedule: tuple[tuple[int, float], ...] = ()
+    kl_coeff: float = 0.5
+    kl_target: float = 0.01
+    grad_clip: float = 0.5
+    num_envs: int = 16
+    rollout_length: int = 32
+    minibatch_size: int = 256
+    num_epochs: int = 3
+    normalize_advantages: bool = True
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_length
+
+    @property
+    def num_minibatches(self) -> int:
+        return self.batch_size // self.minibatch_size
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One run: which env and task, how many seeds and steps, where its files go."""
+
+    env: str = "navigation"
+    task: str = "target"
+    method: str = "no_advice"
+    seeds: int = 1
+    seed: int = 0
+    total_steps: int = 300_000
+    chunk_updates: int = 10
+    checkpoint_every: int = 1
+    out: str = "runs/run"
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.ppo.batch_size
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.num_updates // self.chunk_updates)
+
+
+# --- presets (SPEC.md "PPO (code)") ----------------------------------------------------------
+def preset(env: str) -> RunConfig:
+    """The settings SPEC.md gives for an env (unknown envs: a ConfigError listing them)."""
+    presets = {
+        "navigation": RunConfig(
+            env="navigation",
+            total_steps=300_000,
+            ppo=PPOConfig(
+                lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
+                num_epochs=3, entropy_coef=0.01,
+                network=NetworkConfig(kind="mlp", hidden=(64, 64), one_hot=True),
+            ),
+        ),
+        "usar": RunConfig(
+            env="usar",
+            total_steps=3_000_000,
+            ppo=PPOConfig(
+                lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
+                num_epochs=4, entropy_coef=0.01,
+                network=NetworkConfig(kind="cnn", conv_channels=(16, 32), hidden=(64,),
+                                      one_hot=True, activation="relu"),
+            ),
+        ),
+    }
+    presets["usar10"] = replace(
+        presets["usar"], env="usar10", task="rubble_0.5",
+        ppo=replace(presets["usar"].ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4))),
+    )
+    if env not in presets:
+        raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")
+    return presets[env]
+
+
+# --- validation ----------------------------------------------------------------------------
+def validate(cfg: RunConfig) -> RunConfig:
+    """Raise ConfigError naming the bad field and the fix; return cfg unchanged otherwise."""
+    import envs
+
+    if cfg.env not in envs.names():
+        raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {', '.join(envs.names())}")
+    tasks = envs.make(cfg.env).task_names()
+    if cfg.task not in tasks:
+        raise ConfigError(
+            f"task: unknown task {cfg.task!r} for env {cfg.env!r}; known tasks: {', '.join(tasks)}"
+        )
+    if cfg.method not in METHODS:
+        raise ConfigError(f"method: unknown method {cfg.method!r}; known: {', '.join(METHODS)}")
+    p = cfg.ppo
+    for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every"):
+        if getattr(cfg, name) <= 0:
+            raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
+    for name in ("num_envs", "rollout_length", "minibatch_size", "num_epochs"):
+        if getattr(p, name) <= 0:
+            raise ConfigError(f"ppo.{name}: must be positive, got {getattr(p, name)}")
+    if p.batch_size % p.minibatch_size:
+        raise ConfigError(
+            f"ppo.minibatch_size: {p.minibatch_size} does not divide the batch "
+            f"num_envs x rollout_length = {p.num_envs} x {p.rollout_length} = {p.batch_size}; "
+            "pick a divisor"
+        )
+    if cfg.total_steps < p.batch_size:
+        raise ConfigError(
+            f"total_steps: {cfg.total_steps} is less than one batch ({p.batch_size} steps); "
+            "raise total_steps or shrink ppo.num_envs / ppo.rollout_length"
+        )
+    for name in ("lr", "gamma", "clip", "vf_clip"):
+        if getattr(p, name) <= 0:
+            raise ConfigError(f"ppo.{name}: must be positive, got {getattr(p, name)}")
+    if not 0 <= p.gae_lambda <= 1 or not 0 < p.gamma <= 1:
+        raise ConfigError("ppo.gamma must be in (0, 1] and ppo.gae_lambda in [0, 1]")
+    for name in ("lr_schedule", "entropy_schedule"):
+        sched = getattr(p, name)
+        steps = [s for s, _ in sched]
+        if steps != sorted(steps) or (sched and steps[0] != 0):
+            raise ConfigError(
+                f"ppo.{name}: give (step, value) pairs starting at step 0 in increasing order, "
+                f"got {sched}"
+            )
+    if p.network.kind not in NETWORKS:
+        raise ConfigError(
+            f"ppo.network.kind: unknown network {p.network.kind!r}; known: {', '.join(NETWORKS)}"
+        )
+    if p.network.activation not in ("tanh", "relu"):
+        raise ConfigError("ppo.network.activation: use 'tanh' or 'relu'")
+    return cfg
+
+
+# --- JSON ----------------------------------------------------------------------------------
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def _build(cls, data: dict, path: str = ""):
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ConfigError(
+            f"{path}{sorted(unknown)[0]}: unknown field; known fields: {', '.join(known)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        default = getattr(cls(), name)
+        if is_dataclass(default):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{path}{name}: expected a mapping of fields, got {value!r}")
+            kwargs[name] = _build(type(default), value, f"{path}{name}.")
+        elif isinstance(default, tuple):
+            kwargs[name] = _tuplify(value)
+        else:
+            kwargs[name] = _coerce(f"{path}{name}", default, value)
+    return cls(**kwargs)
+
+
+def _tuplify(value):
+    if isinstance(value, list | tuple):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+def _coerce(name: str, default: Any, value: Any):
+    """Parse a value (possibly a string from the command line) to the default's type."""
+    kind = type(default)
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            return value.lower() in ("true", "1")
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    try:
+        if kind is int and isinstance(value, float) and not value.is_integer():
+            raise ValueError
+        return kind(float(value)) if kind is int else kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: expected {kind.__name__}, got {value!r}") from None
+
+
+def from_dict(data: dict) -> RunConfig:
+    return _build(RunConfig, data)
+
+
+def save(cfg: RunConfig, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(to_dict(cfg), indent=1) + "\n")
+
+
+def load(path: str | Path) -> RunConfig:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"config file {path} is not valid JSON: {e}") from None
+    return from_dict(data)
+
+
+def override(cfg: RunConfig, dotted: dict[str, Any]) -> RunConfig:
+    """Apply `{"ppo.lr": "3e-4", "seeds": "5"}` style overrides (values may be strings)."""
+    data = to_dict(cfg)
+    for key, value in dotted.items():
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if part not in node or not isinstance(node[part], dict):
+                raise ConfigError(f"{key}: unknown field")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(f"{key}: unknown field; known: {', '.join(node)}")
+        if isinstance(node[parts[-1]], tuple | list) and isinstance(value, str):
+            value = json.loads(value.replace("(", "[").replace(")", "]"))
+        node[parts[-1]] = value
+    return from_dict(data)

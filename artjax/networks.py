@@ -1,0 +1,106 @@
+"""Actor-critic networks (flax linen): separate actor and critic towers, masked logits.
+
+Initialisation uses scaled normal (variance-scaling) initialisers, not flax's orthogonal
+one: orthogonal init is a QR decomposition, and a batched QR under `vmap` deadlocked XLA's
+CPU thread pool here (DESIGN.md). The policy head starts near uniform (scale 0.01), the
+value head at unit scale.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from artjax.config import NetworkConfig
+
+MASKED_LOGIT = -1e9  # finite, so masked entries give exact zeros in softmax and entropy
+
+
+def _dense(features: int, scale: float = 1.0) -> nn.Dense:
+    return nn.Dense(
+        features,
+        kernel_init=nn.initializers.variance_scaling(scale, "fan_avg", "truncated_normal"),
+    )
+
+
+class Tower(nn.Module):
+    """Observation encoder + dense layers, ending in `out` linear units."""
+
+    cfg: NetworkConfig
+    out: int
+    out_scale: float
+    obs_rank: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        cfg = self.cfg
+        act = nn.tanh if cfg.activation == "tanh" else nn.relu
+        x = encode_observation(obs, cfg, self.obs_rank)
+        if cfg.kind in ("cnn", "authors_cnn"):
+            channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
+            for i, c in enumerate(channels):
+                x = nn.Conv(c, (2, 2), padding="VALID")(x)
+                x = nn.relu(x)
+                if cfg.kind == "authors_cnn" and i == 0:
+                    x = nn.max_pool(x, (2, 2), strides=(2, 2))
+            x = x.reshape((*x.shape[:-3], -1))
+        else:
+            x = x.reshape((*x.shape[: x.ndim - self.obs_rank], -1))
+        for h in cfg.hidden:
+            x = act(_dense(h)(x))
+        return _dense(self.out, self.out_scale)(x)
+
+
+def encode_observation(obs: jax.Array, cfg: NetworkConfig, obs_rank: int) -> jax.Array:
+    """Float features of an observation: raw codes as floats, or the object code one-hot
+    (plus the colour and state channels as floats) for grid observations."""
+    if cfg.one_hot and obs_rank == 3:
+        obj = jax.nn.one_hot(obs[..., 0].astype(jnp.int32), cfg.num_codes, dtype=jnp.float32)
+        rest = obs[..., 1:].astype(jnp.float32) / 4.0
+        return jnp.concatenate([obj, rest], axis=-1)
+    return obs.astype(jnp.float32)
+
+
+class ActorCritic(nn.Module):
+    """`(logits, value)`; logits of illegal actions (mask False) are set to -1e9."""
+
+    cfg: NetworkConfig
+    num_actions: int
+    obs_rank: int = 3
+
+    def setup(self):
+        self.actor = Tower(self.cfg, self.num_actions, 0.01, self.obs_rank)
+        self.critic = Tower(self.cfg, 1, 1.0, self.obs_rank)
+
+    def __call__(self, obs: jax.Array, mask: jax.Array | None = None):
+        logits = self.actor(obs)
+        if mask is not None:
+            logits = jnp.where(mask, logits, MASKED_LOGIT)
+        return logits, self.value(obs)
+
+    def value(self, obs: jax.Array) -> jax.Array:
+        """The critic alone (e.g. to bootstrap from a truncated episode's last observation)."""
+        return self.critic(obs)[..., 0]
+
+
+def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int) -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward pass of actor plus critic."""
+    params = ActorCritic(cfg, num_actions, len(obs_shape)).init(
+        jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape), jnp.uint8)
+    )
+    total = 0
+    spatial = obs_shape[:-1]
+    for tower in ("actor", "critic"):
+        layers = params["params"][tower]
+        h, w = spatial if len(spatial) == 2 else (1, 1)
+        for name in sorted(layers, key=lambda n: (not n.startswith("Conv"), int(n.split("_")[1]))):
+            kernel = layers[name]["kernel"]
+            if name.startswith("Conv"):
+                h, w = h - 1, w - 1
+                total += 2 * h * w * kernel.size
+                if cfg.kind == "authors_cnn" and name == "Conv_0":
+                    h, w = h // 2, w // 2
+            else:
+                total += 2 * kernel.size
+    return int(total)

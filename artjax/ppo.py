@@ -1,0 +1,238 @@
+"""PPO as pure functions: rollout, truncation-aware GAE, the loss and the update.
+
+Follows RLlib's PPO (what the authors ran): clipped surrogate, an adaptive KL penalty
+(`kl_coeff` scaled by 1.5 / 0.5 when the KL leaves [0.5, 2] x `kl_target`), the squared
+value error clipped at `vf_clip`, advantages standardised over the batch, and an entropy
+bonus. Later methods plug in without copying PPO: `rollout` takes an `action_fn` (advice
+overrides the executed action) and a `reward_fn` (reward shaping); `ppo_update` takes an
+`extra_loss(params, minibatch) -> (loss, metrics)` (e.g. kickstarting's distillation term).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from artjax.config import PPOConfig
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    mask: jax.Array
+    action: jax.Array
+    log_prob: jax.Array  # behaviour log-probability stored for the ratio
+    logits: jax.Array  # the policy's logits at collection, for the KL penalty
+    value: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    bootstrap_value: jax.Array  # V(final_obs) where truncated, else 0
+    episode_done: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+def piecewise(schedule: tuple[tuple[int, float], ...], default: float, step: jax.Array):
+    """Piecewise-linear value at env step `step` (RLlib schedules); `default` if empty."""
+    if not schedule:
+        return jnp.float32(default)
+    xs = jnp.array([s for s, _ in schedule], jnp.float32)
+    ys = jnp.array([v for _, v in schedule], jnp.float32)
+    return jnp.interp(jnp.asarray(step, jnp.float32), xs, ys)
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; the lr schedule is read in env steps."""
+    per_update = cfg.num_epochs * cfg.num_minibatches
+
+    def lr(count):
+        return piecewise(cfg.lr_schedule, cfg.lr, (count // per_update) * cfg.batch_size)
+
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(lr, eps=1e-5))
+
+
+def rollout(
+    env,
+    env_params,
+    policy: Callable,
+    value_fn: Callable,
+    env_state,
+    obs: jax.Array,
+    mask: jax.Array,
+    key: jax.Array,
+    length: int,
+    action_fn: Callable | None = None,
+    reward_fn: Callable | None = None,
+):
+    """Collect `length` steps from a batch of envs. Returns `(carry, transitions, last_obs)`.
+
+    `policy(obs, mask) -> (logits, value)` and `value_fn(obs) -> value` act on a batch.
+    `action_fn(key, obs, mask, logits, sampled) -> (action, log_prob)` may replace the
+    sampled action (advice); by default the student's own sample and its log-probability.
+    `reward_fn(transition_reward, obs, action, next_obs, info) -> reward` may reshape it.
+    """
+    num_envs = obs.shape[0]
+
+    def one_step(carry, k):
+        env_state, obs, mask = carry
+        k_act, k_env, k_adv = jax.random.split(k, 3)
+        logits, value = policy(obs, mask)
+        sampled = jax.random.categorical(k_act, logits)
+        logp_all = jax.nn.log_softmax(logits)
+        if action_fn is None:
+            action = sampled
+            log_prob = jnp.take_along_axis(logp_all, action[:, None], axis=1)[:, 0]
+        else:
+            action, log_prob = action_fn(k_adv, obs, mask, logits, sampled)
+        next_obs, env_state, reward, term, trunc, info = jax.vmap(
+            env.step, in_axes=(0, 0, 0, None)
+        )(jax.random.split(k_env, num_envs), env_state, action, env_params)
+        bootstrap = jnp.where(trunc, value_fn(info["final_obs"]), 0.0)
+        if reward_fn is not None:
+            reward = reward_fn(reward, obs, action, next_obs, info)
+        tr = Transition(
+            obs=obs, mask=mask, action=action, log_prob=log_prob, logits=logits, value=value,
+            reward=reward, terminated=term, truncated=trunc, bootstrap_value=bootstrap,
+            episode_done=info["episode_done"], episode_return=info["episode_return"],
+            episode_length=info["episode_length"],
+        )
+        return (env_state, next_obs, info["action_mask"]), tr
+
+    carry, traj = jax.lax.scan(one_step, (env_state, obs, mask), jax.random.split(key, length))
+    return carry, traj
+
+
+def gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    terminated: jax.Array,
+    truncated: jax.Array,
+    bootstrap_values: jax.Array,
+    last_value: jax.Array,
+    gamma: float,
+    lam: float,
+):
+    """Generalised advantage estimation over time-major (T, N) arrays.
+
+    The next state's value is 0 after a termination, V(final_obs) after a truncation (the
+    episode did not end, the clock did), and the next step's value otherwise; the trace is
+    cut at every episode boundary. Returns `(advantages, returns)`.
+    """
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    next_values = jnp.where(terminated, 0.0, jnp.where(truncated, bootstrap_values, next_values))
+    deltas = rewards + gamma * next_values - values
+    carry_on = 1.0 - jnp.logical_or(terminated, truncated).astype(jnp.float32)
+
+    def back(adv, x):
+        delta, cont = x
+        adv = delta + gamma * lam * cont * adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (deltas, carry_on), reverse=True)
+    return adv, adv + values
+
+
+class Batch(NamedTuple):
+    obs: jax.Array
+    mask: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    logits: jax.Array
+    advantage: jax.Array
+    target: jax.Array
+
+
+def ppo_loss(params, apply_fn, batch: Batch, cfg: PPOConfig, kl_coeff, entropy_coef,
+             extra_loss: Callable | None = None):
+    """RLlib's PPO loss on a minibatch; returns `(loss, metrics)`."""
+    logits, value = apply_fn(params, batch.obs, batch.mask)
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, batch.action[:, None], axis=1)[:, 0]
+    ratio = jnp.exp(logp - batch.log_prob)
+    adv = batch.advantage
+    surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv)
+    old_logp_all = jax.nn.log_softmax(batch.logits)
+    kl = jnp.sum(jnp.exp(old_logp_all) * (old_logp_all - logp_all), axis=-1)
+    entropy = -jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1)
+    vf_loss = jnp.clip(jnp.square(value - batch.target), 0.0, cfg.vf_clip)
+    loss = (
+        -surrogate.mean()
+        + kl_coeff * kl.mean()
+        + cfg.vf_coef * vf_loss.mean()
+        - entropy_coef * entropy.mean()
+    )
+    metrics = {
+        "policy_loss": -surrogate.mean(),
+        "vf_loss": vf_loss.mean(),
+        "kl": kl.mean(),
+        "entropy": entropy.mean(),
+        "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > cfg.clip),
+    }
+    if extra_loss is not None:
+        extra, extra_metrics = extra_loss(params, batch)
+        loss = loss + extra
+        metrics.update(extra_metrics)
+    metrics["total_loss"] = loss
+    return loss, metrics
+
+
+def make_batch(traj: Transition, last_value: jax.Array, cfg: PPOConfig) -> Batch:
+    """Flatten a (T, N) rollout into a (T*N) batch with advantages and value targets."""
+    adv, target = gae(
+        traj.reward, traj.value, traj.terminated, traj.truncated, traj.bootstrap_value,
+        last_value, cfg.gamma, cfg.gae_lambda,
+    )
+    if cfg.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+    def flat(x):
+        return x.reshape((-1, *x.shape[2:]))
+
+    return Batch(
+        obs=flat(traj.obs), mask=flat(traj.mask), action=flat(traj.action),
+        log_prob=flat(traj.log_prob), logits=flat(traj.logits), advantage=flat(adv),
+        target=flat(target),
+    )
+
+
+def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: PPOConfig,
+               kl_coeff, entropy_coef, extra_loss: Callable | None = None):
+    """`num_epochs` passes of shuffled minibatch SGD. Returns `(params, opt_state, metrics)`
+    with metrics averaged over all minibatches."""
+    n = batch.action.shape[0]
+    grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+
+    def minibatch_step(carry, mb):
+        params, opt_state = carry
+        (_, metrics), grads = grad_fn(params, apply_fn, mb, cfg, kl_coeff, entropy_coef,
+                                      extra_loss)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        return (params, opt_state), metrics
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n)
+        shuffled = jax.tree.map(
+            lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size, *x.shape[1:])),
+            batch,
+        )
+        return jax.lax.scan(minibatch_step, carry, shuffled)
+
+    (params, opt_state), metrics = jax.lax.scan(
+        epoch, (params, opt_state), jax.random.split(key, cfg.num_epochs)
+    )
+    return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+
+def adapt_kl_coeff(kl_coeff, kl, cfg: PPOConfig):
+    """RLlib's rule: x1.5 when KL > 2 x target, x0.5 when KL < 0.5 x target."""
+    return jnp.where(
+        kl > 2.0 * cfg.kl_target,
+        kl_coeff * 1.5,
+        jnp.where(kl < 0.5 * cfg.kl_target, kl_coeff * 0.5, kl_coeff),
+    )

@@ -1,0 +1,247 @@
+"""The host loop over jitted chunks: progress, metric files, checkpoints and resume.
+
+A run directory holds `config.json`, `metrics.jsonl` (one row per seed per update) and
+`checkpoints/` (orbax, the whole vmapped train state: params, optimiser, RNG keys, env
+states, counters). Checkpoints are written by orbax into a temporary folder and renamed
+when complete, and `checkpoints/LATEST` is replaced atomically after that, so a crash
+mid-save keeps the previous good checkpoint. Resuming restores the state and drops metric
+rows past it, so a resumed run ends with the same parameters and metrics as one that was
+never stopped (the chunks are the same pure function of the state).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from artjax import config as config_lib
+from artjax.train import METRIC_NAMES, make_train
+
+
+class RunError(RuntimeError):
+    """A run cannot start or continue; the message says why and what to do."""
+
+
+class NonFiniteLoss(RunError):
+    pass
+
+
+def seed_keys(cfg: config_lib.RunConfig) -> jax.Array:
+    """One raw PRNG key per seed: seed `cfg.seed + i` for i in range(cfg.seeds)."""
+    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(cfg.seeds)])
+
+
+class Checkpoints:
+    """Orbax checkpoints of the vmapped train state under `run_dir/checkpoints`."""
+
+    def __init__(self, run_dir: Path, keep: int = 2):
+        import orbax.checkpoint as ocp
+
+        self.dir = (run_dir / "checkpoints").resolve()
+        self.keep = keep
+        self._ocp = ocp
+        self._ckpt = ocp.StandardCheckpointer()
+
+    def latest(self) -> Path | None:
+        pointer = self.dir / "LATEST"
+        if not pointer.exists():
+            return None
+        path = self.dir / pointer.read_text().strip()
+        return path if path.exists() else None
+
+    def save(self, state, chunk: int) -> Path:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        path = self.dir / f"chunk_{chunk:06d}"
+        if path.exists():
+            shutil.rmtree(path)
+        self._ckpt.save(path, state)
+        self._ckpt.wait_until_finished()
+        tmp = self.dir / "LATEST.tmp"
+        tmp.write_text(path.name)
+        os.replace(tmp, self.dir / "LATEST")
+        old = sorted(p for p in self.dir.glob("chunk_*") if p.is_dir() and p != path)
+        for p in old[: max(0, len(old) - (self.keep - 1))]:
+            shutil.rmtree(p, ignore_errors=True)
+        return path
+
+    def restore(self, abstract_state, path: Path | None = None):
+        path = path or self.latest()
+        if path is None:
+            raise RunError(f"no checkpoint in {self.dir}: nothing to resume; start a new run")
+        try:
+            return self._ckpt.restore(path, abstract_state)
+        except Exception as e:  # orbax raises several types for missing/corrupt/mismatched
+            raise RunError(
+                f"checkpoint {path} could not be restored ({type(e).__name__}: "
+                f"{str(e).splitlines()[0][:200]}); it is corrupt or was written by a different "
+                "config. Delete it to fall back to an older one, or start a new run."
+            ) from None
+
+
+class Progress:
+    """One updating line: env steps, steps/s, mean return, ETA."""
+
+    def __init__(self, total_steps: int, stream=sys.stderr):
+        self.total = total_steps
+        self.stream = stream
+        self.t0 = time.perf_counter()
+        self.tty = stream.isatty()
+
+    def show(self, steps: int, done_at_start: int, ret: float | None, final: bool = False):
+        elapsed = time.perf_counter() - self.t0
+        rate = (steps - done_at_start) / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - steps) / rate if rate > 0 else float("inf")
+        pct = 100 * steps / max(self.total, 1)
+        ret_s = "n/a" if ret is None or math.isnan(ret) else f"{ret:.3f}"
+        eta_s = f"{eta:.0f}s" if math.isfinite(eta) else "?"
+        line = (f"[{pct:5.1f}%] {steps:,}/{self.total:,} steps/seed  {rate:,.0f} steps/s/seed  "
+                f"return {ret_s}  ETA {eta_s}")
+        end = "\n" if (final or not self.tty) else "\r"
+        print(line, end=end, file=self.stream, flush=True)
+
+
+def _rows(metrics: dict, seeds: list[int], first_update: int) -> list[dict]:
+    """(S, U) metric arrays -> one JSON row per seed per update (NaN -> null)."""
+    arrays = {k: np.asarray(v) for k, v in metrics.items()}
+    num_updates = next(iter(arrays.values())).shape[1]
+    rows = []
+    for u in range(num_updates):
+        for s, seed in enumerate(seeds):
+            row = {"seed": seed, "update": first_update + u + 1}
+            for k in METRIC_NAMES:
+                v = arrays[k][s, u].item()
+                row[k] = None if isinstance(v, float) and not math.isfinite(v) else v
+            rows.append(row)
+    return rows
+
+
+def _check_finite(metrics: dict, seeds: list[int], first_update: int) -> None:
+    loss = np.asarray(metrics["total_loss"])
+    bad = ~np.isfinite(loss)
+    if bad.any():
+        s, u = map(int, np.argwhere(bad)[0])
+        raise NonFiniteLoss(
+            f"non-finite loss (seed {seeds[s]}, update {first_update + u + 1}); the run stops "
+            "here and keeps its last good checkpoint. Lower ppo.lr or check the reward scale."
+        )
+
+
+def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bool = True):
+    """Train `cfg` (validated first) in its run directory; resume if asked.
+
+    Returns `(state, run_dir)`. Raises RunError for bad run directories and checkpoints.
+    """
+    import envs
+
+    config_lib.validate(cfg)
+    run_dir = Path(cfg.out)
+    cfg_path = run_dir / "config.json"
+    metrics_path = run_dir / "metrics.jsonl"
+    if resume:
+        if not cfg_path.exists():
+            raise RunError(f"--resume {run_dir}: no config.json there; is it a run directory?")
+    elif metrics_path.exists() and metrics_path.stat().st_size > 0:
+        raise RunError(
+            f"{run_dir} already holds a run (metrics.jsonl); resume it with --resume {run_dir} "
+            "or choose another --out"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        config_lib.save(cfg, cfg_path)
+
+    env = envs.make(cfg.env)
+    env_params = env.task(cfg.task)
+    trainer = make_train(env, cfg)
+    seeds = [cfg.seed + i for i in range(cfg.seeds)]
+    init = jax.jit(jax.vmap(lambda k: trainer.init(k, env_params)))
+    # No buffer donation: on Ctrl-C the last completed state must still be there to save.
+    chunk_fn = jax.jit(jax.vmap(lambda s: trainer.run_chunk(s, env_params)))
+    ckpts = Checkpoints(run_dir)
+
+    keys = seed_keys(cfg)
+    if resume:
+        abstract = jax.eval_shape(init, keys)
+        state = ckpts.restore(abstract)
+        start_chunk = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+        _truncate_metrics(metrics_path, int(np.asarray(state.update)[0]))
+        log(f"resuming {run_dir} at update {int(np.asarray(state.update)[0])} "
+            f"(chunk {start_chunk}/{trainer.num_chunks})")
+    else:
+        state = init(keys)
+        start_chunk = 0
+
+    steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
+    bar = Progress(trainer.total_updates * cfg.ppo.batch_size) if progress else None
+    done_at_start = start_chunk * steps_per_chunk
+    last_saved = start_chunk
+    chunk = start_chunk
+    try:
+        with open(metrics_path, "a") as mf:
+            for chunk in range(start_chunk, trainer.num_chunks):
+                new_state, metrics = chunk_fn(state)
+                metrics = jax.device_get(metrics)
+                _check_finite(metrics, seeds, chunk * cfg.chunk_updates)
+                state = new_state
+                for row in _rows(metrics, seeds, chunk * cfg.chunk_updates):
+                    mf.write(json.dumps(row) + "\n")
+                mf.flush()
+                done = chunk + 1
+                if done % cfg.checkpoint_every == 0 or done == trainer.num_chunks:
+                    ckpts.save(state, done)
+                    last_saved = done
+                if bar:
+                    ret = np.nanmean(np.asarray(metrics["return_mean"])[:, -1]) if np.isfinite(
+                        np.asarray(metrics["return_mean"])[:, -1]).any() else None
+                    bar.show(done * steps_per_chunk, done_at_start, ret,
+                             final=done == trainer.num_chunks)
+    except KeyboardInterrupt:
+        if chunk + 1 > last_saved and int(np.asarray(state.update)[0]) > 0:
+            saved = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+            ckpts.save(state, saved)
+        log(f"\ninterrupted: checkpoint saved; continue with --resume {run_dir}")
+        raise
+    return state, run_dir
+
+
+def _truncate_metrics(path: Path, updates: int) -> None:
+    """Keep the metric rows of the first `updates` updates (those the checkpoint covers)."""
+    if not path.exists():
+        return
+    keep = []
+    with open(path) as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a partly written last line
+            if row.get("update", 0) <= updates:
+                keep.append(line if line.endswith("\n") else line + "\n")
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(keep))
+    os.replace(tmp, path)
+
+
+def load_run(run_dir: str | Path):
+    """`(cfg, trainer, env, state)` of a finished or stopped run (its latest checkpoint)."""
+    import envs
+
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        raise RunError(f"{run_dir}: no config.json; is it a run directory?")
+    cfg = config_lib.validate(config_lib.load(cfg_path))
+    env = envs.make(cfg.env)
+    env_params = env.task(cfg.task)
+    trainer = make_train(env, cfg)
+    init = jax.vmap(lambda k: trainer.init(k, env_params))
+    state = Checkpoints(run_dir).restore(jax.eval_shape(init, seed_keys(cfg)))
+    return cfg, trainer, env, state
