@@ -52,13 +52,24 @@ class Tower(nn.Module):
         return _dense(self.out, self.out_scale)(x)
 
 
+NUM_COLOURS, NUM_STATES = 6, 4  # MiniGrid colours; states (door state, agent direction)
+
+
 def encode_observation(obs: jax.Array, cfg: NetworkConfig, obs_rank: int) -> jax.Array:
-    """Float features of an observation: raw codes as floats, or the object code one-hot
-    (plus the colour and state channels as floats) for grid observations."""
+    """Float features of an observation: raw codes as floats, or, for grid observations
+    with `one_hot`, each channel one-hot (object, colour, state). One-hot matters: with the
+    raw state channel the agent's direction is a magnitude at a position-dependent input,
+    which a small MLP decodes poorly."""
     if cfg.one_hot and obs_rank == 3:
-        obj = jax.nn.one_hot(obs[..., 0].astype(jnp.int32), cfg.num_codes, dtype=jnp.float32)
-        rest = obs[..., 1:].astype(jnp.float32) / 4.0
-        return jnp.concatenate([obj, rest], axis=-1)
+        codes = obs.astype(jnp.int32)
+        return jnp.concatenate(
+            [
+                jax.nn.one_hot(codes[..., 0], cfg.num_codes, dtype=jnp.float32),
+                jax.nn.one_hot(codes[..., 1], NUM_COLOURS, dtype=jnp.float32),
+                jax.nn.one_hot(codes[..., 2], NUM_STATES, dtype=jnp.float32),
+            ],
+            axis=-1,
+        )
     return obs.astype(jnp.float32)
 
 

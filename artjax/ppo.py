@@ -212,7 +212,7 @@ def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: P
                                       extra_loss)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree.norm(grads)
         return (params, opt_state), metrics
 
     def epoch(carry, k):

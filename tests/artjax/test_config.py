@@ -1,0 +1,81 @@
+"""Config: presets, validation that names the field, JSON round trip, dotted overrides."""
+
+from dataclasses import replace
+
+import pytest
+
+from artjax import config as C
+
+
+def test_presets_validate_and_match_spec():
+    for env in ("navigation", "usar", "usar10"):
+        C.validate(C.preset(env))
+    usar = C.preset("usar").ppo
+    assert usar.batch_size == 8192 and usar.minibatch_size == 256 and usar.num_epochs == 4
+    assert usar.lr == 2e-3 and usar.gae_lambda == 0.8 and usar.kl_coeff == 0.5
+    assert usar.vf_clip == 10.0 and usar.gamma == 0.99 and usar.entropy_coef == 0.01
+    nav = C.preset("navigation").ppo
+    assert nav.batch_size == 512 and nav.minibatch_size == 256 and nav.num_epochs == 3
+    assert C.preset("usar10").ppo.lr_schedule == ((0, 2e-3), (3_000_000, 1e-4))
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(env="usr"), "env: unknown env 'usr'; known envs: usar"),
+        (dict(task="nope"), "task: unknown task 'nope' for env 'navigation'; known tasks"),
+        (dict(method="art"), "method: unknown method 'art'; known: no_advice"),
+        (dict(total_steps=0), "total_steps: must be positive"),
+        (dict(total_steps=100), "total_steps: 100 is less than one batch"),
+        (dict(seeds=-1), "seeds: must be positive"),
+    ],
+)
+def test_bad_run_fields_are_named(change, match):
+    with pytest.raises(C.ConfigError, match=match):
+        C.validate(replace(C.preset("navigation"), **change))
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(minibatch_size=300), "ppo.minibatch_size: 300 does not divide the batch"),
+        (dict(num_envs=0), "ppo.num_envs: must be positive"),
+        (dict(lr=-1.0), "ppo.lr: must be positive"),
+        (dict(lr_schedule=((5, 1e-3), (0, 1e-4))), "ppo.lr_schedule: give"),
+        (dict(network=C.NetworkConfig(kind="transformer")), "ppo.network.kind: unknown"),
+    ],
+)
+def test_bad_ppo_fields_are_named(change, match):
+    cfg = C.preset("navigation")
+    with pytest.raises(C.ConfigError, match=match):
+        C.validate(replace(cfg, ppo=replace(cfg.ppo, **change)))
+
+
+def test_json_round_trip(tmp_path):
+    cfg = C.preset("usar10")
+    C.save(cfg, tmp_path / "config.json")
+    assert C.load(tmp_path / "config.json") == cfg
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(C.ConfigError, match="does not exist"):
+        C.load(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(C.ConfigError, match="not valid JSON"):
+        C.load(tmp_path / "bad.json")
+    (tmp_path / "extra.json").write_text('{"ppo": {"lrr": 1}}')
+    with pytest.raises(C.ConfigError, match="ppo.lrr: unknown field"):
+        C.load(tmp_path / "extra.json")
+
+
+def test_overrides_parse_strings():
+    cfg = C.override(C.preset("navigation"), {
+        "ppo.lr": "3e-4", "seeds": "5", "ppo.network.hidden": "[128, 32]",
+        "ppo.normalize_advantages": "false",
+    })
+    assert cfg.ppo.lr == 3e-4 and cfg.seeds == 5 and cfg.ppo.network.hidden == (128, 32)
+    assert cfg.ppo.normalize_advantages is False
+    with pytest.raises(C.ConfigError, match="seeds: expected int"):
+        C.override(cfg, {"seeds": "many"})
+    with pytest.raises(C.ConfigError, match="ppo.nope: unknown field"):
+        C.override(cfg, {"ppo.nope": 1})

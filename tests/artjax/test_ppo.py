@@ -1,0 +1,77 @@
+"""PPO pieces: GAE against a hand computation, schedules, the KL rule, masked sampling."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from artjax import config as C
+from artjax import ppo
+from artjax.train import make_train
+
+
+def test_gae_with_a_truncation_and_a_termination():
+    g, lam = 0.9, 0.5
+    # One env, 5 steps: step 1 is truncated (bootstrap V(final) = 2.0), step 3 terminates.
+    r = np.array([1.0, 0.0, 2.0, 1.0, 0.5])
+    v = np.array([0.5, 1.0, 0.2, 0.3, 0.4])
+    term = np.array([0, 0, 0, 1, 0], bool)
+    trunc = np.array([0, 1, 0, 0, 0], bool)
+    boot = np.array([0, 2.0, 0, 0, 0])
+    last = 0.7
+    # By hand, backwards.
+    d4 = 0.5 + g * last - 0.4
+    a4 = d4
+    d3 = 1.0 + 0 - 0.3  # terminated: no bootstrap
+    a3 = d3  # trace cut
+    d2 = 2.0 + g * 0.3 - 0.2
+    a2 = d2 + g * lam * a3
+    d1 = 0.0 + g * 2.0 - 1.0  # truncated: bootstrap from V(final_obs)
+    a1 = d1  # trace cut
+    d0 = 1.0 + g * 1.0 - 0.5
+    a0 = d0 + g * lam * a1
+    expect = np.array([a0, a1, a2, a3, a4])
+    adv, ret = ppo.gae(*(jnp.asarray(x)[:, None] for x in (r, v, term, trunc, boot)),
+                       jnp.array([last]), g, lam)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], expect, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret)[:, 0], expect + v, rtol=1e-6)
+
+
+def test_piecewise_schedule():
+    s = ((0, 1.0), (100, 0.0), (200, 0.5))
+    vals = [float(ppo.piecewise(s, 9.0, t)) for t in (0, 50, 100, 150, 400)]
+    np.testing.assert_allclose(vals, [1.0, 0.5, 0.0, 0.25, 0.5])
+    assert float(ppo.piecewise((), 9.0, 5)) == 9.0
+
+
+def test_kl_coefficient_rule():
+    cfg = C.PPOConfig(kl_target=0.01)
+    assert float(ppo.adapt_kl_coeff(0.5, 0.03, cfg)) == 0.75
+    assert float(ppo.adapt_kl_coeff(0.5, 0.001, cfg)) == 0.25
+    assert float(ppo.adapt_kl_coeff(0.5, 0.01, cfg)) == 0.5
+
+
+def test_masked_actions_are_never_sampled():
+    env = envs.make("usar")
+    cfg = C.preset("usar")
+    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=32, rollout_length=64,
+                                   network=C.NetworkConfig(kind="mlp", hidden=(16,))))
+    trainer = make_train(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(0))
+    net = trainer.network
+
+    def policy(obs, mask):
+        return net.apply(state.params, obs, mask)
+
+    def value_fn(obs):
+        return net.apply(state.params, obs, method=type(net).value)
+
+    _, traj = jax.jit(lambda s: ppo.rollout(
+        env, env.default_params, policy, value_fn, s.env_state, s.obs, s.mask, s.key, 400))(state)
+    legal = np.take_along_axis(np.asarray(traj.mask), np.asarray(traj.action)[..., None], -1)
+    assert legal.all()
+    assert np.asarray(traj.mask)[..., 5].any(), "some states face rubble"
+    probs = jax.nn.softmax(traj.logits)
+    assert float(jnp.max(jnp.where(traj.mask, 0.0, probs))) == 0.0

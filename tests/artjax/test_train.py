@@ -1,0 +1,81 @@
+"""The jitted-function API: determinism, tracing once, vmaps over seeds and tasks, learning."""
+
+from dataclasses import replace
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from artjax import config as C
+from artjax.train import METRIC_NAMES, make_train
+from tests.artjax.helpers import tiny_config
+
+
+def test_train_is_a_pure_function_of_the_key():
+    env = envs.make("navigation")
+    train = make_train(env, tiny_config())
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+    run = jax.jit(jax.vmap(train))
+    s1, m1 = run(keys)
+    s2, m2 = run(keys)
+    for k in METRIC_NAMES:
+        np.testing.assert_array_equal(m1[k], m2[k])  # bit-identical, NaNs included
+    assert m1["env_steps"].shape == (2, train.total_updates)
+    np.testing.assert_array_equal(m1["env_steps"][0], 128 * np.arange(1, 9))
+    chex.assert_trees_all_equal(s1.params, s2.params)
+    # Different seeds differ.
+    assert not np.array_equal(m1["total_loss"][0], m1["total_loss"][1])
+
+
+def test_run_chunk_traces_once():
+    env = envs.make("navigation")
+    trainer = make_train(env, tiny_config())
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def chunk(state):
+        return trainer.run_chunk(state)
+
+    state = trainer.init(jax.random.PRNGKey(0))
+    for _ in range(3):
+        state, metrics = chunk(state)
+    assert int(state.update) == 6
+
+
+def test_vmap_over_task_params_is_a_reward_sweep():
+    env = envs.make("navigation")
+    train = make_train(env, tiny_config())
+    params = jax.tree.map(lambda a, b: jnp.stack([a, b]), env.task("source"), env.task("target"))
+    keys = jnp.stack([jax.random.PRNGKey(0)] * 2)
+    state, metrics = jax.jit(jax.vmap(train))(keys, params)
+    np.testing.assert_array_equal(state.env_state.goal_pos[0, 0], [1, 1])
+    np.testing.assert_array_equal(state.env_state.goal_pos[1, 0], [10, 10])
+
+
+@pytest.fixture(scope="module")
+def navigation_run():
+    """PPO with the navigation preset, 2 seeds x 150k steps (about a minute on 2 cores)."""
+    env = envs.make("navigation")
+    cfg = replace(C.preset("navigation"), seeds=2, total_steps=150_000, chunk_updates=10)
+    train = make_train(env, C.validate(cfg))
+    _, metrics = jax.jit(jax.vmap(train))(jnp.stack([jax.random.PRNGKey(s) for s in (0, 1)]))
+    return np.nanmean(np.asarray(metrics["return_mean"])[:, -20:], axis=1)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_ppo_learns_navigation(navigation_run):
+    """Random legal play scores about 0.17 on the target task; PPO must clearly learn it."""
+    assert (navigation_run >= 0.7).all(), navigation_run
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 3's target of 0.8 is not met yet: PPO settles at 0.77-0.79 in a wall-following "
+    "local optimum (optimal play about 0.90, the authors' teacher 0.864); see RESULTS.md"))
+def test_ppo_reaches_the_issue_target_on_navigation(navigation_run):
+    assert (navigation_run >= 0.8).all(), navigation_run
