@@ -22,7 +22,8 @@ if not authors_teachers.default_dir().is_dir():
 
 def _evaluate(env_name, policy_name, task, n):
     env = envs.make(env_name)
-    stats = evaluate_policy(env, env.task(task), authors_teachers.make_sampler(policy_name), jax.random.key(0), n)
+    policy = authors_teachers.make_sampler(policy_name)
+    stats = evaluate_policy(env, env.task(task), policy, jax.random.key(0), n)
     return summarise(stats)
 
 
