@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 METHODS = ("no_advice",)
-NETWORKS = ("mlp", "cnn", "authors_cnn")
+NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
 
 
 class ConfigError(ValueError):
@@ -28,8 +28,9 @@ class NetworkConfig:
     `mlp`: dense layers of `hidden` on the flattened float observation.
     `cnn`: `conv_channels` 2x2 convolutions (stride 1), then dense `hidden`.
     `authors_cnn`: the authors' 32-64-128 2x2 CNN with a 2x2 max-pool after the first.
-    `one_hot`: one-hot the object channel of grid observations (`num_codes` codes) instead of
-    feeding raw integer codes.
+    `objects`: dense `hidden` on a compact fixed encoding of grid observations: for each
+    code of `object_codes`, the columns and rows that hold it, and the agent's direction.
+    `one_hot`: one-hot every channel of grid observations instead of raw integer codes.
     """
 
     kind: str = "mlp"
@@ -38,6 +39,7 @@ class NetworkConfig:
     one_hot: bool = False
     num_codes: int = 11
     activation: str = "tanh"
+    object_codes: tuple[int, ...] = (6, 8, 10)
 
 
 @dataclass(frozen=True)
@@ -106,7 +108,7 @@ def preset(env: str) -> RunConfig:
             ppo=PPOConfig(
                 lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
                 num_epochs=3, entropy_coef=0.01,
-                network=NetworkConfig(kind="mlp", hidden=(64, 64), one_hot=True),
+                network=NetworkConfig(kind="objects", hidden=(64, 64)),
             ),
         ),
         "usar": RunConfig(
@@ -115,8 +117,7 @@ def preset(env: str) -> RunConfig:
             ppo=PPOConfig(
                 lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
                 num_epochs=4, entropy_coef=0.01,
-                network=NetworkConfig(kind="cnn", conv_channels=(16, 32), hidden=(64,),
-                                      one_hot=True, activation="relu"),
+                network=NetworkConfig(kind="objects", hidden=(64, 64)),
             ),
         ),
     }

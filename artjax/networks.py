@@ -45,7 +45,7 @@ class Tower(nn.Module):
                 if cfg.kind == "authors_cnn" and i == 0:
                     x = nn.max_pool(x, (2, 2), strides=(2, 2))
             x = x.reshape((*x.shape[:-3], -1))
-        else:
+        elif cfg.kind != "objects":
             x = x.reshape((*x.shape[: x.ndim - self.obs_rank], -1))
         for h in cfg.hidden:
             x = act(_dense(h)(x))
@@ -55,11 +55,33 @@ class Tower(nn.Module):
 NUM_COLOURS, NUM_STATES = 6, 4  # MiniGrid colours; states (door state, agent direction)
 
 
+AGENT_CODE = 10
+
+
+def object_features(obs: jax.Array, codes: tuple[int, ...]) -> jax.Array:
+    """A compact, fixed encoding of a MiniGrid-style grid: for each object code, which
+    columns and which rows hold it (two binary marginals of length W and H), plus the
+    agent's direction one-hot. USAR's 17x17x3 grid becomes 3 x 34 + 4 = 106 inputs instead
+    of 6069 one-hot entries; the static walls, which never change, are left out."""
+    obj = obs[..., 0]
+    feats = []
+    for c in codes:
+        at = obj == c
+        feats += [jnp.any(at, axis=-1), jnp.any(at, axis=-2)]
+    agent = obj == AGENT_CODE
+    direction = jnp.sum(jnp.where(agent, obs[..., 2], 0), axis=(-2, -1)).astype(jnp.int32)
+    feats = [f.astype(jnp.float32) for f in feats]
+    feats.append(jax.nn.one_hot(direction, NUM_STATES, dtype=jnp.float32))
+    return jnp.concatenate(feats, axis=-1)
+
+
 def encode_observation(obs: jax.Array, cfg: NetworkConfig, obs_rank: int) -> jax.Array:
     """Float features of an observation: raw codes as floats, or, for grid observations
     with `one_hot`, each channel one-hot (object, colour, state). One-hot matters: with the
     raw state channel the agent's direction is a magnitude at a position-dependent input,
     which a small MLP decodes poorly."""
+    if cfg.kind == "objects" and obs_rank == 3:
+        return object_features(obs, cfg.object_codes)
     if cfg.one_hot and obs_rank == 3:
         codes = obs.astype(jnp.int32)
         return jnp.concatenate(

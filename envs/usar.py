@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from envs import facing_grid as fg
@@ -188,8 +187,3 @@ class USAR(Environment):
 
     def render(self, state, tile: int = 12) -> jax.Array:
         return fg.render_codes(self.observe(state), tile)
-
-    # --- conveniences for tests and analyses -------------------------------------------
-    def free_cells(self) -> np.ndarray:
-        """(n, 2) all non-wall cells."""
-        return np.argwhere(self.layout.cells != WALL).astype(np.int32)

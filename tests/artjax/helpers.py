@@ -9,6 +9,6 @@ def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
     """Navigation, 2 seeds, 4 chunks of 2 updates of 8 envs x 16 steps: compiles in seconds."""
     base = C.preset("navigation")
     ppo = replace(base.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
-                  network=C.NetworkConfig(kind="mlp", hidden=(16,), one_hot=True))
+                  network=C.NetworkConfig(kind="objects", hidden=(16,)))
     cfg = replace(base, seeds=2, total_steps=8 * 16 * 8, chunk_updates=2, out=str(out), ppo=ppo)
     return C.validate(replace(cfg, **run))

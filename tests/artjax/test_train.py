@@ -68,14 +68,6 @@ def navigation_run():
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_ppo_learns_navigation(navigation_run):
-    """Random legal play scores about 0.17 on the target task; PPO must clearly learn it."""
-    assert (navigation_run >= 0.7).all(), navigation_run
-
-
-@pytest.mark.slow
-@pytest.mark.timeout(600)
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 3's target of 0.8 is not met yet: PPO settles at 0.77-0.79 in a wall-following "
-    "local optimum (optimal play about 0.90, the authors' teacher 0.864); see RESULTS.md"))
-def test_ppo_reaches_the_issue_target_on_navigation(navigation_run):
+    """Mean return >= 0.8 on the target task (random legal play about 0.17; optimal play
+    about 0.90; the authors' target teacher 0.864)."""
     assert (navigation_run >= 0.8).all(), navigation_run

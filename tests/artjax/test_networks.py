@@ -1,0 +1,52 @@
+"""Networks: the compact object encoding, masking, FLOP counts."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from artjax import config as C
+from artjax.networks import ActorCritic, count_flops, object_features
+from envs.usar import USARState
+
+
+def test_object_features_by_hand():
+    env = envs.make("usar")
+    st = USARState(
+        agent_pos=jnp.array([1, 2], jnp.int32), agent_dir=jnp.int32(3),
+        rubble_pos=jnp.array([[2, 2]], jnp.int32), rubble_present=jnp.array([True]),
+        victim_pos=jnp.array([13, 9], jnp.int32), time=jnp.int32(0),
+        episode_return=jnp.float32(0),
+    )
+    f = np.asarray(object_features(env.observe(st), (6, 8, 10)))
+    assert f.shape == (3 * 34 + 4,)
+    rubble_x, rubble_y, victim_x, victim_y, agent_x, agent_y = np.split(f[:102], 6)
+    assert np.nonzero(rubble_x)[0].tolist() == [2] and np.nonzero(rubble_y)[0].tolist() == [2]
+    assert np.nonzero(victim_x)[0].tolist() == [13] and np.nonzero(victim_y)[0].tolist() == [9]
+    assert np.nonzero(agent_x)[0].tolist() == [1] and np.nonzero(agent_y)[0].tolist() == [2]
+    np.testing.assert_array_equal(f[102:], [0, 0, 0, 1])
+    # Removed rubble disappears from the rubble marginals.
+    g = np.asarray(object_features(env.observe(st.replace(rubble_present=jnp.array([False]))),
+                                   (6, 8, 10)))
+    assert g[:34].sum() == 0
+
+
+def test_masked_logits_give_zero_probability():
+    env = envs.make("usar")
+    for kind in ("objects", "mlp"):
+        net = ActorCritic(C.NetworkConfig(kind=kind, hidden=(8,)), 7, 3)
+        obs, st = env.reset(jax.random.PRNGKey(0), env.default_params)
+        mask = env.action_mask(st, env.default_params)
+        params = net.init(jax.random.PRNGKey(1), obs[None], mask[None])
+        logits, value = net.apply(params, obs[None], mask[None])
+        probs = np.asarray(jax.nn.softmax(logits))[0]
+        assert (probs[~np.asarray(mask)] == 0).all() and value.shape == (1,)
+
+
+def test_flop_counts():
+    mlp = C.NetworkConfig(kind="mlp", hidden=(64, 64))
+    # Two towers of 867->64->64->(7 | 1) dense layers on raw codes.
+    expect = 2 * (867 * 64 + 64 * 64 + 64 * 7) + 2 * (867 * 64 + 64 * 64 + 64)
+    assert count_flops(mlp, (17, 17, 3), 7) == expect
+    authors = count_flops(C.NetworkConfig(kind="authors_cnn", hidden=()), (17, 17, 3), 7)
+    assert 5e6 < authors < 2e7
