@@ -33,8 +33,11 @@ lock: install
 	  echo '# `make install` applies them with `pip -c constraints.txt`; regenerate with `make lock`.'; \
 	  cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
 
+# Benchmarks (need the `bench` extra: the CPU build of torch 2.13.0, for the PPO peer).
 bench: install
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,bench]'
 	$(BIN)/python benchmarks/env_throughput.py
+	$(BIN)/python benchmarks/ppo_throughput.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

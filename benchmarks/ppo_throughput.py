@@ -1,0 +1,153 @@
+"""PPO env-steps/s on USAR: artjax (JAX) vs a CleanRL-style PyTorch PPO, side by side.
+
+SPEC.md's USAR settings (batch 8192 = 64 envs x 128 steps, minibatch 256, 4 epochs) in two
+regimes: (b) the compact `objects` network (per-step overheads dominate) and (a) the
+authors' 32-64-128 CNN (matrix arithmetic dominates). Each measurement runs in its own
+process (so peak RSS is its own); the first update (compilation for JAX) is reported
+apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout forward
++ 0.5 critic on `final_obs` + 3 x epochs for the update's forward and backward), set
+against this machine's float32 matmul peak measured in the same run.
+
+    python benchmarks/ppo_throughput.py                  # both regimes
+    python benchmarks/ppo_throughput.py --regimes objects --updates 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(a).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
+
+
+def one_jax(network: str, seeds: int, updates: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    import envs
+    from artjax import config as C
+    from artjax.networks import count_flops
+    from artjax.train import make_train
+
+    cfg = C.preset("usar")
+    net = C.NetworkConfig(kind=network, hidden=(64, 64) if network == "objects" else ())
+    cfg = C.validate(replace(cfg, seeds=seeds, chunk_updates=1, ppo=replace(cfg.ppo, network=net)))
+    env = envs.make("usar")
+    trainer = make_train(env, cfg)
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(seeds)])
+    state = jax.jit(jax.vmap(trainer.init))(keys)
+    chunk = jax.jit(jax.vmap(trainer.run_chunk))
+    t0 = time.perf_counter()
+    state, m = chunk(state)
+    jax.block_until_ready(m)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(updates):
+        t0 = time.perf_counter()
+        state, m = chunk(state)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    per_update = times[len(times) // 2]
+    return {"impl": "jax", "network": network, "seeds": seeds,
+            "steps_per_s": seeds * cfg.ppo.batch_size / per_update,
+            "first_update_s": first, "update_s": times,
+            "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
+            "flops_per_step_factor": 1.5 + 3 * cfg.ppo.num_epochs}
+
+
+def one_torch(network: str, updates: int) -> dict:
+    import torch
+
+    from artjax import config as C
+    from artjax.networks import count_flops
+    from benchmarks.peers import ppo_torch
+
+    torch.set_num_threads(2)
+    out = ppo_torch.run(network, updates=updates + 1)
+    net = C.NetworkConfig(kind=network, hidden=(64, 64) if network == "objects" else ())
+    return {"impl": f"torch {torch.__version__}", "network": network, "seeds": 1,
+            "steps_per_s": out["steps_per_s"], "first_update_s": None,
+            "update_s": out["update_s"], "flops_forward": count_flops(net, (17, 17, 3), 7),
+            "flops_per_step_factor": 1 + 3 * 4}
+
+
+def measure(args) -> dict:
+    if args.one == "jax":
+        row = one_jax(args.network, args.seeds, args.updates)
+    elif args.one == "torch":
+        row = one_torch(args.network, args.updates)
+    else:
+        row = {"impl": "matmul", "flops_per_s": matmul_peak()}
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--regimes", default="objects,authors_cnn")
+    ap.add_argument("--updates", type=int, default=3, help="timed updates per measurement")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--one", choices=("jax", "torch", "matmul"), help=argparse.SUPPRESS)
+    ap.add_argument("--network", default="objects", help=argparse.SUPPRESS)
+    ap.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(measure(args)))
+        return
+
+    def sub(*extra):
+        cmd = [sys.executable, __file__, *extra]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+
+    peak = sub("--one", "matmul")["flops_per_s"]
+    print(f"float32 matmul peak: {peak / 1e9:.1f} GFLOP/s")
+    rows = []
+    for network in args.regimes.split(","):
+        plan = [("torch", 1), ("jax", 1)] + ([("jax", 5)] if network == "objects" else [])
+        updates = args.updates if network == "objects" else 1
+        base = None
+        for impl, seeds in plan:
+            row = sub("--one", impl, "--network", network, "--seeds", str(seeds),
+                      "--updates", str(updates))
+            flops = row["flops_forward"] * row["flops_per_step_factor"] * row["steps_per_s"]
+            row["achieved_flops_per_s"] = flops
+            row["fraction_of_matmul_peak"] = flops / peak
+            if impl == "torch":
+                base = row["steps_per_s"]
+            row["ratio_vs_torch"] = row["steps_per_s"] / base if base else None
+            rows.append(row)
+            print(f"{network:>11} {row['impl']:>18} seeds {seeds}: {row['steps_per_s']:>9,.0f} "
+                  f"steps/s, {row['ratio_vs_torch']:.1f}x torch, "
+                  f"{100 * row['fraction_of_matmul_peak']:.1f}% of matmul peak, "
+                  f"first update {row['first_update_s'] or 0:.1f} s, "
+                  f"peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"matmul_peak": peak, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
