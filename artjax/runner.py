@@ -183,7 +183,6 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     bar = Progress(trainer.total_updates * cfg.ppo.batch_size) if progress else None
     done_at_start = start_chunk * steps_per_chunk
     last_saved = start_chunk
-    chunk = start_chunk
     try:
         with open(metrics_path, "a") as mf:
             for chunk in range(start_chunk, trainer.num_chunks):
@@ -204,10 +203,12 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                     bar.show(done * steps_per_chunk, done_at_start, ret,
                              final=done == trainer.num_chunks)
     except KeyboardInterrupt:
-        if chunk + 1 > last_saved and int(np.asarray(state.update)[0]) > 0:
-            saved = int(np.asarray(state.update)[0]) // cfg.chunk_updates
-            ckpts.save(state, saved)
-        log(f"\ninterrupted: checkpoint saved; continue with --resume {run_dir}")
+        # `state` is the last completed chunk's state (a chunk in flight is discarded).
+        chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+        if chunks_done > last_saved:
+            ckpts.save(state, chunks_done)
+        log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
+            f"--resume {run_dir}")
         raise
     return state, run_dir
 
