@@ -5,6 +5,8 @@
     artjax evaluate runs/nav --episodes 1000      # eval.json: statistics per seed, aggregated
     artjax reproduce --scale cpu --out results/   # every part of the paper that exists so far
     artjax envs                                   # the environments and their tasks
+    artjax teacher --env usar --task source       # train (or finish) a teacher in the store
+    artjax compare --env usar --methods art,non_adaptive,ideal,no_advice --seeds 5 --out runs/usar
 
 `train` takes every field of `artjax.config.RunConfig` as a flag, generated from the
 dataclasses (`--seeds 5`, `--ppo.lr 3e-4`, `--ppo.network.hidden "[128, 128]"`); the
@@ -131,6 +133,52 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_teacher(args) -> int:
+    from artjax import config as C
+    from artjax import runner, teachers
+
+    try:
+        cfg = teachers.teacher_config(args.env, args.task, args.total_steps or 0,
+                                      Path(args.root) if args.root else None)
+    except C.ConfigError as e:
+        raise SystemExit(f"artjax teacher: bad config: {e}") from None
+    _enable_compile_cache()
+    try:
+        path = teachers.ensure_teacher(args.env, args.task, args.total_steps or 0,
+                                       Path(args.root) if args.root else None)
+    except runner.RunError as e:
+        raise SystemExit(f"artjax teacher: {e}") from None
+    print(f"teacher {args.env}/{args.task}: {path} ({cfg.total_steps:,} steps)")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from artjax import compare, runner
+    from artjax import config as C
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in C.METHODS]
+    if not methods or unknown:
+        raise SystemExit(f"artjax compare: --methods: unknown method(s) {', '.join(unknown)}; "
+                         f"known: {', '.join(C.METHODS)}")
+    try:
+        base = _train_config(args)
+        for m in methods:  # every method's config is checked before anything trains
+            compare.method_config(base, m, Path(base.out))
+    except C.ConfigError as e:
+        raise SystemExit(f"artjax compare: bad config: {e}") from None
+    _enable_compile_cache()
+    out = Path(base.out)
+    try:
+        compare.run_methods(base, methods, out, log=lambda s: print(s, flush=True))
+        compare.report(base, methods, out, episodes=args.episodes)
+    except runner.RunError as e:
+        raise SystemExit(f"artjax compare: {e}") from None
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from artjax import evaluate, runner
 
@@ -172,6 +220,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     _config_flags(tp, RunConfig)
     tp.set_defaults(func=cmd_train)
+    cp = sub.add_parser("compare", help="run several methods and write figures and results.md")
+    cp.add_argument("--methods", default="art,non_adaptive,ideal,no_advice")
+    cp.add_argument("--episodes", type=int, default=500,
+                    help="episodes to evaluate the teachers on the student's task")
+    cp.add_argument("--config", help="a config.json to start from")
+    _config_flags(cp, RunConfig)
+    cp.set_defaults(func=cmd_compare)
+    hp = sub.add_parser("teacher", help="train (or finish) a teacher in the teacher store")
+    hp.add_argument("--env", required=True)
+    hp.add_argument("--task", default="source")
+    hp.add_argument("--total-steps", type=int, default=0, help="0: the env preset's budget")
+    hp.add_argument("--root", help="the store's folder (default $ARTJAX_TEACHERS or teachers/)")
+    hp.set_defaults(func=cmd_teacher)
     vp = sub.add_parser("evaluate", help="evaluate a run's final policies")
     vp.add_argument("run_dir")
     vp.add_argument("--episodes", type=int, default=1000)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-METHODS = ("no_advice",)
+METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
 
 
@@ -75,6 +75,69 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
+class AdviceConfig:
+    """The advice probability p(t) (SPEC.md "ART (Algorithm 1)" step 4), in student env steps.
+
+    Before `burn_in`, p = `initial_rate`; after it, p = `iftp * adr**(t - burn_in)` (`decay`
+    "adr") or `max(0, iftp - ads * (t - burn_in))` ("ads"); p = 0 from `cutoff` on.
+    `coin` "env" draws the advice coin per environment per step, "batch" one per step for all
+    envs (the authors' per-worker coin). `log_prob` is what PPO stores as the behaviour
+    log-probability of an advised step: "student" (the student's log-probability of the
+    executed action, SPEC.md step 5), "sampled" (of the action the student had sampled: the
+    authors' bias, to reproduce them) or "mixture" (log of the behaviour mixture
+    (1 - p) pi_S + p pi_T, the exact correction).
+    """
+
+    initial_rate: float = 0.0
+    burn_in: int = 0
+    iftp: float = 0.8
+    decay: str = "adr"
+    adr: float = 0.999997
+    ads: float = 0.0
+    cutoff: int = 300_000
+    coin: str = "env"
+    log_prob: str = "student"
+
+
+@dataclass(frozen=True)
+class RewardModelConfig:
+    """The reward model M (eq. 2) and the error model E (eq. 3): MLPs on the observation
+    (encoded as the policy network's `network.kind` encodes it) and the one-hot action.
+
+    Fitting is Adam minibatch regression for `epochs` passes over the data, `holdout` of it
+    kept aside for the reported held-out loss. `nonzero_weight` multiplies the squared error
+    of samples with a non-zero target (sparse rewards: the authors up-weighted them; 1 = plain
+    MSE). `teacher_steps` is omega, the teacher's own steps collected in its task for D_T;
+    `buffer_size` the student samples kept for D_S (a ring buffer on the device).
+    `rounding` "round" rounds M + E to the nearest integer as the authors did in USAR.
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    network: str = "objects"
+    lr: float = 1e-3
+    epochs: int = 10
+    minibatch_size: int = 256
+    holdout: float = 0.1
+    nonzero_weight: float = 1.0
+    teacher_steps: int = 50_000
+    buffer_size: int = 65_536
+    rounding: str = "none"
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """When and how the ART teacher adapts (SPEC.md schedule table): from student step
+    `start` (TTST) for `window` steps, every `every` (ILTF) steps, fit E on D_S, then
+    `iterations` (TTI) teacher PPO iterations with the reward M + E under `teacher_ppo`."""
+
+    start: int = 40_000
+    window: int = 3_000
+    every: int = 4_000
+    iterations: int = 500
+    teacher_ppo: PPOConfig = field(default_factory=PPOConfig)
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One run: which env and task, how many seeds and steps, where its files go."""
 
@@ -88,6 +151,12 @@ class RunConfig:
     checkpoint_every: int = 1
     out: str = "runs/run"
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    advice: AdviceConfig = field(default_factory=AdviceConfig)
+    reward_model: RewardModelConfig = field(default_factory=RewardModelConfig)
+    adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    teacher: str = ""  # teacher run directory; "" = the teacher store's default for the method
+    teacher_task: str = "source"  # the task of the (non-ideal) teacher
+    teacher_steps: int = 0  # steps to train a missing teacher; 0 = the env preset's total_steps
 
     @property
     def num_updates(self) -> int:
@@ -101,29 +170,47 @@ class RunConfig:
 # --- presets (SPEC.md "PPO (code)") ----------------------------------------------------------
 def preset(env: str) -> RunConfig:
     """The settings SPEC.md gives for an env (unknown envs: a ConfigError listing them)."""
+    nav_ppo = PPOConfig(
+        lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
+        num_epochs=3, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
+    )
+    usar_ppo = PPOConfig(
+        lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
+        num_epochs=4, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
+    )
     presets = {
         "navigation": RunConfig(
             env="navigation",
             total_steps=300_000,
-            ppo=PPOConfig(
-                lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
-                num_epochs=3, entropy_coef=0.01,
-                network=NetworkConfig(kind="objects", hidden=(64, 64)),
+            ppo=nav_ppo,
+            advice=AdviceConfig(burn_in=0, iftp=0.8, decay="adr", adr=0.999997, cutoff=300_000),
+            adapt=AdaptConfig(
+                start=40_000, window=3_000, every=4_000, iterations=500,
+                teacher_ppo=replace(nav_ppo, lr=1e-4, entropy_coef=0.012),
             ),
+            reward_model=RewardModelConfig(teacher_steps=20_480, buffer_size=65_536),
         ),
         "usar": RunConfig(
             env="usar",
             total_steps=3_000_000,
-            ppo=PPOConfig(
-                lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
-                num_epochs=4, entropy_coef=0.01,
-                network=NetworkConfig(kind="objects", hidden=(64, 64)),
+            ppo=usar_ppo,
+            advice=AdviceConfig(
+                burn_in=100_000, initial_rate=0.0, iftp=1.0, decay="adr", adr=0.9999985,
+                cutoff=1_200_000,
             ),
+            adapt=AdaptConfig(
+                start=100_000, window=30_000, every=5_000, iterations=150,
+                teacher_ppo=replace(usar_ppo, lr=1.5e-3),
+            ),
+            reward_model=RewardModelConfig(teacher_steps=65_536, buffer_size=131_072),
         ),
     }
+    usar10_ppo = replace(usar_ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4)))
     presets["usar10"] = replace(
-        presets["usar"], env="usar10", task="rubble_0.5",
-        ppo=replace(presets["usar"].ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4))),
+        presets["usar"], env="usar10", task="rubble_0.5", teacher_task="teacher",
+        ppo=usar10_ppo,
+        advice=AdviceConfig(burn_in=0, iftp=0.5, decay="ads", ads=5e-7, cutoff=1_000_000),
+        adapt=replace(presets["usar"].adapt, teacher_ppo=replace(usar_ppo, lr=1.5e-3)),
     )
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")
@@ -181,7 +268,58 @@ def validate(cfg: RunConfig) -> RunConfig:
         )
     if p.network.activation not in ("tanh", "relu"):
         raise ConfigError("ppo.network.activation: use 'tanh' or 'relu'")
+    if cfg.teacher_task not in tasks:
+        raise ConfigError(
+            f"teacher_task: unknown task {cfg.teacher_task!r} for env {cfg.env!r}; known tasks: "
+            f"{', '.join(tasks)}"
+        )
+    from artjax import advising
+
+    advising.validate(cfg.advice)
+    _validate_reward_model(cfg)
+    _validate_adapt(cfg)
     return cfg
+
+
+def _validate_reward_model(cfg: RunConfig) -> None:
+    r = cfg.reward_model
+    for name in ("lr", "epochs", "minibatch_size", "nonzero_weight", "teacher_steps",
+                 "buffer_size"):
+        if getattr(r, name) <= 0:
+            raise ConfigError(f"reward_model.{name}: must be positive, got {getattr(r, name)}")
+    if not 0.0 <= r.holdout < 1.0:
+        raise ConfigError(f"reward_model.holdout: a fraction in [0, 1), got {r.holdout}")
+    if r.rounding not in ("none", "round"):
+        raise ConfigError(f"reward_model.rounding: use 'none' or 'round', got {r.rounding!r}")
+    if r.network not in ("objects", "mlp"):
+        raise ConfigError(
+            f"reward_model.network: the observation encoding, 'objects' or 'mlp', got {r.network!r}"
+        )
+    if any(h <= 0 for h in r.hidden):
+        raise ConfigError(f"reward_model.hidden: layer sizes must be positive, got {r.hidden}")
+    if cfg.method == "art" and r.buffer_size < cfg.ppo.batch_size:
+        raise ConfigError(
+            f"reward_model.buffer_size: {r.buffer_size} is smaller than one student batch "
+            f"({cfg.ppo.batch_size}); raise it"
+        )
+
+
+def _validate_adapt(cfg: RunConfig) -> None:
+    a = cfg.adapt
+    if a.start < 0:
+        raise ConfigError(f"adapt.start: must be >= 0, got {a.start}")
+    for name in ("window", "every", "iterations"):
+        if getattr(a, name) <= 0:
+            raise ConfigError(f"adapt.{name}: must be positive, got {getattr(a, name)}")
+    t = a.teacher_ppo
+    for name in ("num_envs", "rollout_length", "minibatch_size", "num_epochs"):
+        if getattr(t, name) <= 0:
+            raise ConfigError(f"adapt.teacher_ppo.{name}: must be positive, got {getattr(t, name)}")
+    if t.batch_size % t.minibatch_size:
+        raise ConfigError(
+            f"adapt.teacher_ppo.minibatch_size: {t.minibatch_size} does not divide the teacher's "
+            f"batch {t.num_envs} x {t.rollout_length} = {t.batch_size}; pick a divisor"
+        )
 
 
 # --- JSON ----------------------------------------------------------------------------------

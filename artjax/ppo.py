@@ -34,6 +34,7 @@ class Transition(NamedTuple):
     episode_done: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
+    advised: jax.Array  # bool: the executed action was the teacher's
 
 
 def piecewise(schedule: tuple[tuple[int, float], ...], default: float, step: jax.Array):
@@ -71,13 +72,15 @@ def rollout(
     """Collect `length` steps from a batch of envs. Returns `(carry, transitions, last_obs)`.
 
     `policy(obs, mask) -> (logits, value)` and `value_fn(obs) -> value` act on a batch.
-    `action_fn(key, obs, mask, logits, sampled) -> (action, log_prob)` may replace the
-    sampled action (advice); by default the student's own sample and its log-probability.
+    `action_fn(key, obs, mask, logits, sampled, step) -> (action, log_prob, advised)` may
+    replace the sampled action (advice; `step` is the index of the step in the rollout); by
+    default the student's own sample and its log-probability.
     `reward_fn(transition_reward, obs, action, next_obs, info) -> reward` may reshape it.
     """
     num_envs = obs.shape[0]
 
-    def one_step(carry, k):
+    def one_step(carry, xs):
+        k, step = xs
         env_state, obs, mask = carry
         k_act, k_env, k_adv = jax.random.split(k, 3)
         logits, value = policy(obs, mask)
@@ -86,8 +89,9 @@ def rollout(
         if action_fn is None:
             action = sampled
             log_prob = jnp.take_along_axis(logp_all, action[:, None], axis=1)[:, 0]
+            advised = jnp.zeros((num_envs,), bool)
         else:
-            action, log_prob = action_fn(k_adv, obs, mask, logits, sampled)
+            action, log_prob, advised = action_fn(k_adv, obs, mask, logits, sampled, step)
         next_obs, env_state, reward, term, trunc, info = jax.vmap(
             env.step, in_axes=(0, 0, 0, None)
         )(jax.random.split(k_env, num_envs), env_state, action, env_params)
@@ -98,11 +102,13 @@ def rollout(
             obs=obs, mask=mask, action=action, log_prob=log_prob, logits=logits, value=value,
             reward=reward, terminated=term, truncated=trunc, bootstrap_value=bootstrap,
             episode_done=info["episode_done"], episode_return=info["episode_return"],
-            episode_length=info["episode_length"],
+            episode_length=info["episode_length"], advised=advised,
         )
         return (env_state, next_obs, info["action_mask"]), tr
 
-    carry, traj = jax.lax.scan(one_step, (env_state, obs, mask), jax.random.split(key, length))
+    carry, traj = jax.lax.scan(
+        one_step, (env_state, obs, mask), (jax.random.split(key, length), jnp.arange(length))
+    )
     return carry, traj
 
 

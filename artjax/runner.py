@@ -17,6 +17,7 @@ import os
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from artjax import config as config_lib
-from artjax.train import METRIC_NAMES, make_train
+from artjax.train import make_train
 
 
 class RunError(RuntimeError):
@@ -109,7 +110,7 @@ class Progress:
         print(line, end=end, file=self.stream, flush=True)
 
 
-def _rows(metrics: dict, seeds: list[int], first_update: int) -> list[dict]:
+def _rows(metrics: dict, seeds: list[int], first_update: int, names) -> list[dict]:
     """(S, U) metric arrays -> one JSON row per seed per update (NaN -> null)."""
     arrays = {k: np.asarray(v) for k, v in metrics.items()}
     num_updates = next(iter(arrays.values())).shape[1]
@@ -117,7 +118,7 @@ def _rows(metrics: dict, seeds: list[int], first_update: int) -> list[dict]:
     for u in range(num_updates):
         for s, seed in enumerate(seeds):
             row = {"seed": seed, "update": first_update + u + 1}
-            for k in METRIC_NAMES:
+            for k in names:
                 v = arrays[k][s, u].item()
                 row[k] = None if isinstance(v, float) and not math.isfinite(v) else v
             rows.append(row)
@@ -154,18 +155,32 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
             f"{run_dir} already holds a run (metrics.jsonl); resume it with --resume {run_dir} "
             "or choose another --out"
         )
+    from artjax import teachers
+
+    teacher = teachers.resolve(cfg, log=log)
+    if teacher is not None and not cfg.teacher:
+        cfg = replace(cfg, teacher=teacher.run_dir)  # config.json names the teacher used
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         config_lib.save(cfg, cfg_path)
 
     env = envs.make(cfg.env)
     env_params = env.task(cfg.task)
-    trainer = make_train(env, cfg)
+    trainer = make_train(env, cfg, teacher)
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     init = jax.jit(jax.vmap(lambda k: trainer.init(k, env_params)))
-    # No buffer donation: on Ctrl-C the last completed state must still be there to save.
-    chunk_fn = jax.jit(jax.vmap(lambda s: trainer.run_chunk(s, env_params)))
+    # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a
+    # few: advising, adapting, after the cut-off). No buffer donation: on Ctrl-C the last
+    # completed state must still be there to save.
+    compiled: dict = {}
+
+    def chunk_fn(state, plan):
+        if plan not in compiled:
+            compiled[plan] = jax.jit(jax.vmap(lambda s: trainer.run_chunk(s, env_params, plan)))
+        return compiled[plan](state)
+
     ckpts = Checkpoints(run_dir)
+    timing = Timing(run_dir / "timing.json", resume)
 
     keys = seed_keys(cfg)
     if resume:
@@ -176,7 +191,9 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         log(f"resuming {run_dir} at update {int(np.asarray(state.update)[0])} "
             f"(chunk {start_chunk}/{trainer.num_chunks})")
     else:
-        state = init(keys)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(init(keys))
+        timing.add("init", time.perf_counter() - t0)
         start_chunk = 0
 
     steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
@@ -186,17 +203,22 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     try:
         with open(metrics_path, "a") as mf:
             for chunk in range(start_chunk, trainer.num_chunks):
-                new_state, metrics = chunk_fn(state)
+                plan = trainer.chunk_plan(chunk)
+                t0 = time.perf_counter()
+                new_state, metrics = chunk_fn(state, plan)
                 metrics = jax.device_get(metrics)
+                timing.add_chunk(plan, time.perf_counter() - t0)
                 _check_finite(metrics, seeds, chunk * cfg.chunk_updates)
                 state = new_state
-                for row in _rows(metrics, seeds, chunk * cfg.chunk_updates):
+                for row in _rows(metrics, seeds, chunk * cfg.chunk_updates,
+                                 trainer.metric_names):
                     mf.write(json.dumps(row) + "\n")
                 mf.flush()
                 done = chunk + 1
                 if done % cfg.checkpoint_every == 0 or done == trainer.num_chunks:
                     ckpts.save(state, done)
                     last_saved = done
+                    timing.write()
                 if bar:
                     ret = np.nanmean(np.asarray(metrics["return_mean"])[:, -1]) if np.isfinite(
                         np.asarray(metrics["return_mean"])[:, -1]).any() else None
@@ -207,10 +229,44 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
         if chunks_done > last_saved:
             ckpts.save(state, chunks_done)
+        timing.write()
         log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
             f"--resume {run_dir}")
         raise
     return state, run_dir
+
+
+class Timing:
+    """Wall time by kind of work, written to `timing.json`: `init` (for ART: collecting
+    D_T and fitting M), `student` (chunks of student updates only, advice included) and
+    `adapt_chunks` (chunks holding a teacher adaptation: fitting E, teacher PPO, and their
+    student updates). The first chunk of each kind includes its compilation."""
+
+    def __init__(self, path: Path, resume: bool):
+        self.path = path
+        self.data = {"init_s": 0.0, "student_s": 0.0, "student_updates": 0,
+                     "adapt_chunks_s": 0.0, "adapt_chunk_updates": 0, "adaptations": 0}
+        if resume and path.exists():
+            try:
+                self.data.update(json.loads(path.read_text()))
+            except json.JSONDecodeError:
+                pass
+
+    def add(self, kind: str, seconds: float) -> None:
+        self.data[f"{kind}_s"] += seconds
+
+    def add_chunk(self, plan, seconds: float) -> None:
+        updates = sum(c for _, c in plan)
+        adapts = sum(c for f, c in plan if f.adapt)
+        kind = "adapt_chunks" if adapts else "student"
+        self.data[f"{kind}_s"] += seconds
+        self.data["adapt_chunk_updates" if adapts else "student_updates"] += updates
+        self.data["adaptations"] += adapts
+
+    def write(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1) + "\n")
+        os.replace(tmp, self.path)
 
 
 def _truncate_metrics(path: Path, updates: int) -> None:
@@ -242,7 +298,10 @@ def load_run(run_dir: str | Path):
     cfg = config_lib.validate(config_lib.load(cfg_path))
     env = envs.make(cfg.env)
     env_params = env.task(cfg.task)
-    trainer = make_train(env, cfg)
+    from artjax import teachers
+
+    teacher = teachers.load_teacher(cfg.teacher) if cfg.method in teachers.ADVISING else None
+    trainer = make_train(env, cfg, teacher)
     init = jax.vmap(lambda k: trainer.init(k, env_params))
     state = Checkpoints(run_dir).restore(jax.eval_shape(init, seed_keys(cfg)))
     return cfg, trainer, env, state

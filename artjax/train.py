@@ -2,22 +2,30 @@
 
 `train` is pure, so `jax.jit(jax.vmap(train))(keys)` trains several seeds at once, and
 `jax.vmap(train)(keys, stacked_params)` is a reward sweep. It is built from `init(key)` and
-`run_chunk(state) -> (state, metrics)` (a `lax.scan` over `chunk_updates` updates), which the
+`run_chunk(state, plan) -> (state, metrics)` (scans over the updates of one chunk), which the
 runner calls between its host-side work (progress, files, checkpoints). Metrics are stacked
-per update by the scan and leave the device once per chunk.
+per update by the scans and leave the device once per chunk.
+
+The teaching schedule is static: which updates advise (before the cut-off), keep the
+student's data (up to the last adaptation) and adapt the teacher (the ART window) is known
+from the config alone. Each chunk therefore has a static *plan*, a tuple of segments
+`(UpdateFlags, count)`, each a `lax.scan` of identical updates: collect, adapt, collect, ...
+as nested scans, never a `lax.cond` around the adaptation (under `vmap` both branches run).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from artjax import ppo
+from artjax.advising import advice_prob, mix_actions
 from artjax.config import RunConfig
+from artjax.methods import NoAdvice, make_method
 from artjax.networks import ActorCritic
 
 # Per-update metrics written by the runner, in this order.
@@ -25,6 +33,19 @@ METRIC_NAMES = (
     "env_steps", "return_mean", "episode_length_mean", "episodes", "total_loss", "policy_loss",
     "vf_loss", "kl", "kl_coeff", "entropy", "clip_fraction", "grad_norm", "lr", "entropy_coef",
 )
+ADVICE_METRICS = ("advice_prob", "advised_fraction")
+
+
+class UpdateFlags(NamedTuple):
+    """What one student update does besides PPO (static: part of the compiled program)."""
+
+    advise: bool = False  # mix the teacher's actions in (before the advice cut-off)
+    record: bool = False  # keep the batch in the method's student buffer D_S
+    adapt: bool = False  # after the update, the teacher adapts
+
+
+PLAIN = UpdateFlags()
+Plan = tuple  # ((UpdateFlags, count), ...): the segments of one chunk
 
 
 @struct.dataclass
@@ -38,6 +59,7 @@ class TrainState:
     kl_coeff: jax.Array
     update: jax.Array  # updates done
     env_steps: jax.Array  # student env steps taken
+    method_state: Any = None  # the teaching method's per-seed state ({} when stateless)
 
 
 @dataclass(frozen=True)
@@ -48,6 +70,7 @@ class Trainer:
     config: RunConfig
     network: ActorCritic
     optimizer: Any
+    method: Any = NoAdvice()
 
     @property
     def num_chunks(self) -> int:
@@ -58,6 +81,51 @@ class Trainer:
         """Updates actually run: total_steps rounded up to whole chunks."""
         return self.config.num_chunks * self.config.chunk_updates
 
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        extra = ADVICE_METRICS if self.method.advises else ()
+        return METRIC_NAMES + extra + tuple(self.method.metric_names)
+
+    # --- the static schedule ------------------------------------------------------------
+    def flags(self, update: int) -> UpdateFlags:
+        """The flags of update `update` (1-based): its batch covers student steps
+        [(update - 1) B, update B)."""
+        m, cfg = self.method, self.config
+        b = cfg.ppo.batch_size
+        advise = m.advises and (update - 1) * b < cfg.advice.cutoff
+        adapt_at = self.adaptation_updates()
+        record = m.records and bool(adapt_at) and update <= max(adapt_at)
+        return UpdateFlags(advise=advise, record=record, adapt=update in adapt_at)
+
+    def adaptation_updates(self) -> tuple[int, ...]:
+        """Updates after which the teacher adapts. As the authors' inner loop: an update
+        whose step count t exceeds the last trigger by more than ILTF resets the trigger, and
+        adapts if TTST < t < TTST + window (so USAR, batch 8192: 106k, 115k, 123k)."""
+        if not self.method.adapts:
+            return ()
+        a, b = self.config.adapt, self.config.ppo.batch_size
+        out, last = [], 0
+        for u in range(1, self.total_updates + 1):
+            t = u * b
+            if t - last > a.every:
+                last = t
+                if a.start < t < a.start + a.window:
+                    out.append(u)
+        return tuple(out)
+
+    def chunk_plan(self, chunk: int) -> Plan:
+        """The segments of chunk `chunk` (0-based): runs of updates with equal flags."""
+        n = self.config.chunk_updates
+        plan: list[list] = []
+        for u in range(chunk * n + 1, (chunk + 1) * n + 1):
+            f = self.flags(u)
+            if plan and plan[-1][0] == f:
+                plan[-1][1] += 1
+            else:
+                plan.append([f, 1])
+        return tuple((f, c) for f, c in plan)
+
+    # --- the run --------------------------------------------------------------------------
     def init(self, key: jax.Array, env_params=None) -> TrainState:
         env_params = self.env.default_params if env_params is None else env_params
         cfg = self.config.ppo
@@ -67,6 +135,8 @@ class Trainer:
         )
         mask = jax.vmap(self.env.action_mask, in_axes=(0, None))(env_state, env_params)
         params = self.network.init(k_net, obs[:1], mask[:1])
+        # The method's key is derived apart, so a no-advice student's stream is unchanged.
+        method_state = self.method.init(jax.random.fold_in(key, 7), env_params)
         return TrainState(
             params=params,
             opt_state=self.optimizer.init(params),
@@ -77,14 +147,18 @@ class Trainer:
             kl_coeff=jnp.float32(cfg.kl_coeff),
             update=jnp.int32(0),
             env_steps=jnp.int32(0),
+            method_state=method_state,
         )
 
-    def update(self, state: TrainState, env_params=None):
-        """One PPO iteration: collect a batch, update, adapt the KL coefficient."""
+    def update(self, state: TrainState, env_params=None, flags: UpdateFlags = PLAIN):
+        """One PPO iteration: collect a batch (with advice), update, adapt the KL
+        coefficient; then, where the schedule says, the teacher adapts."""
         env_params = self.env.default_params if env_params is None else env_params
         cfg = self.config.ppo
         net = self.network
+        method = self.method
         key, k_roll, k_upd = jax.random.split(state.key, 3)
+        mstate = state.method_state
 
         def policy(obs, mask):
             return net.apply(state.params, obs, mask)
@@ -92,16 +166,33 @@ class Trainer:
         def value_fn(obs):
             return net.apply(state.params, obs, method=ActorCritic.value)
 
+        action_fn = None
+        if flags.advise:
+            advice_cfg = self.config.advice
+
+            def action_fn(k, obs, mask, logits, sampled, step):
+                p = advice_prob(advice_cfg, state.env_steps + step * cfg.num_envs)
+                t_logits = method.teacher_logits(mstate, obs, mask)
+                adv = mix_actions(k, p, logits, sampled, t_logits, advice_cfg)
+                return adv.action, adv.log_prob, adv.advised
+
         (env_state, obs, mask), traj = ppo.rollout(
             self.env, env_params, policy, value_fn, state.env_state, state.obs, state.mask,
-            k_roll, cfg.rollout_length,
+            k_roll, cfg.rollout_length, action_fn=action_fn,
         )
+        if flags.record:
+            mstate = method.record(mstate, traj)
         batch = ppo.make_batch(traj, value_fn(obs), cfg)
         entropy_coef = ppo.piecewise(cfg.entropy_schedule, cfg.entropy_coef, state.env_steps)
         params, opt_state, m = ppo.ppo_update(
             state.params, state.opt_state, self.optimizer, net.apply, batch, k_upd, cfg,
             state.kl_coeff, entropy_coef,
         )
+        if flags.adapt:
+            k_adapt = jax.random.fold_in(key, 11)
+            mstate, adapt_metrics = method.adapt(mstate, k_adapt, env_params)
+        else:
+            adapt_metrics = method.empty_adapt_metrics()
         env_steps = state.env_steps + cfg.batch_size
         episodes = traj.episode_done.sum()
         denom = jnp.maximum(episodes, 1)
@@ -117,32 +208,61 @@ class Trainer:
             "lr": ppo.piecewise(cfg.lr_schedule, cfg.lr, state.env_steps),
             "entropy_coef": entropy_coef,
             **m,
+            **adapt_metrics,
+            **method.state_metrics(mstate),
         }
+        if method.advises:
+            metrics["advice_prob"] = (
+                advice_prob(self.config.advice, state.env_steps) if flags.advise
+                else jnp.float32(0.0)
+            )
+            metrics["advised_fraction"] = traj.advised.mean(dtype=jnp.float32)
         new_state = state.replace(
             params=params, opt_state=opt_state, env_state=env_state, obs=obs, mask=mask,
             key=key, kl_coeff=ppo.adapt_kl_coeff(state.kl_coeff, m["kl"], cfg),
-            update=state.update + 1, env_steps=env_steps,
+            update=state.update + 1, env_steps=env_steps, method_state=mstate,
         )
-        return new_state, {k: metrics[k] for k in METRIC_NAMES}
+        return new_state, {k: metrics[k] for k in self.metric_names}
 
-    def run_chunk(self, state: TrainState, env_params=None):
-        """`chunk_updates` updates in one `lax.scan`; metrics stacked per update."""
+    def run_chunk(self, state: TrainState, env_params=None, plan: Plan | None = None):
+        """One chunk: a `lax.scan` per segment of `plan` (default: chunk 0's plan, which is
+        every chunk's plan for a method without a schedule); metrics stacked per update."""
+        plan = self.chunk_plan(0) if plan is None else plan
+        outs = []
+        for flags, count in plan:
 
-        def body(s, _):
-            return self.update(s, env_params)
+            def body(s, _, flags=flags):
+                return self.update(s, env_params, flags)
 
-        return jax.lax.scan(body, state, None, length=self.config.chunk_updates)
+            state, m = jax.lax.scan(body, state, None, length=count)
+            outs.append(m)
+        return state, jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *outs)
+
+    def plans(self) -> list[tuple[Plan, int]]:
+        """The run's chunk plans grouped into runs of equal consecutive plans:
+        `[(plan, number_of_chunks), ...]`."""
+        groups: list[list] = []
+        for c in range(self.num_chunks):
+            p = self.chunk_plan(c)
+            if groups and groups[-1][0] == p:
+                groups[-1][1] += 1
+            else:
+                groups.append([p, 1])
+        return [(p, n) for p, n in groups]
 
     def train(self, key: jax.Array, env_params=None):
         """The whole run as one pure function: `(final_state, metrics)` with metrics of
-        shape (total_updates,) each (chunks of scans, flattened)."""
+        shape (total_updates,) each (scans of chunks, flattened)."""
         state = self.init(key, env_params)
+        outs = []
+        for plan, count in self.plans():
 
-        def chunk(s, _):
-            return self.run_chunk(s, env_params)
+            def chunk(s, _, plan=plan):
+                return self.run_chunk(s, env_params, plan)
 
-        state, metrics = jax.lax.scan(chunk, state, None, length=self.num_chunks)
-        return state, jax.tree.map(lambda m: m.reshape((-1, *m.shape[2:])), metrics)
+            state, m = jax.lax.scan(chunk, state, None, length=count)
+            outs.append(jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), m))
+        return state, jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *outs)
 
     __call__ = train
 
@@ -151,9 +271,12 @@ def make_network(env, config: RunConfig) -> ActorCritic:
     return ActorCritic(config.ppo.network, env.num_actions, len(env.observation_shape))
 
 
-def make_train(env, config: RunConfig) -> Trainer:
-    """Build the trainer of `config` for `env` (validate the config first)."""
+def make_train(env, config: RunConfig, teacher=None) -> Trainer:
+    """Build the trainer of `config` for `env` (validate the config first). Advising
+    methods need a `teacher` (`artjax.teachers.load_teacher`)."""
+    source = env.task(teacher.task) if teacher is not None else None
     return Trainer(
         env=env, config=config, network=make_network(env, config),
         optimizer=ppo.make_optimizer(config.ppo),
+        method=make_method(env, config, teacher, source),
     )

@@ -1,0 +1,143 @@
+"""`artjax compare`: several methods on one env, one run directory each, then the report.
+
+Each method is an ordinary run (`OUT/METHOD/` with `config.json`, `metrics.jsonl`,
+checkpoints; one compiled program per method with the seeds vmapped); a finished run is
+skipped and a stopped one resumed, so an interrupted compare continues where it stopped.
+The report is the paper's Fig. 3 (student return, mean and 95% bootstrap band over seeds),
+Fig. 4 (advice probability) and `results.md`: area under the curve, final return and the
+steps to reach 90% of the ideal teacher's return (evaluated on the target task), with
+bootstrap confidence intervals, plus ART's reward-model errors and the wall-time split.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from artjax import config as config_lib
+
+LABELS = {
+    "art": "ART", "non_adaptive": "non-adaptive teacher", "ideal": "ideal teacher",
+    "no_advice": "no advice", "random": "random init (no advice)",
+}
+
+
+def method_config(base: config_lib.RunConfig, method: str, out: Path) -> config_lib.RunConfig:
+    return config_lib.validate(replace(base, method=method, out=str(out / method)))
+
+
+def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=print) -> None:
+    """Train each method (skipping finished runs, resuming stopped ones)."""
+    from artjax import runner, teachers
+
+    for m in methods:
+        cfg = method_config(base, m, out)
+        run_dir = Path(cfg.out)
+        if teachers.is_complete(run_dir):
+            log(f"[{m}] finished earlier: {run_dir}")
+            continue
+        resume = (run_dir / "config.json").exists()
+        log(f"[{m}] {'resuming' if resume else 'training'} {cfg.seeds} seeds x "
+            f"{cfg.total_steps:,} steps -> {run_dir}")
+        runner.run(cfg, resume=resume, log=log)
+
+
+def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: int = 777):
+    """Mean return of the teacher a method advises from, on the student's task."""
+    import envs
+    from artjax import evaluate, teachers
+
+    teacher = teachers.resolve(replace(cfg, method=method))
+    env = envs.make(cfg.env)
+
+    def policy(key, obs, mask):
+        logits, _ = teacher.network.apply(teacher.params, obs, mask)
+        return jax.random.categorical(key, logits)
+
+    stats = evaluate.evaluate_policy(env, env.task(cfg.task), policy, jax.random.PRNGKey(seed),
+                                     episodes)
+    return float(np.mean(stats["episode_return"])), teacher.run_dir
+
+
+def _art_lines(run_dir: Path) -> list[str]:
+    """ART's reward-model errors and the teacher's work, from its metrics.jsonl."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    adapt_rows = [r for r in rows if r.get("e_holdout_loss") is not None]
+    if not rows:
+        return []
+
+    def mean(key, rs):
+        vals = [r[key] for r in rs if r.get(key) is not None]
+        return (float(np.mean(vals)), float(np.std(vals))) if vals else (float("nan"), 0.0)
+
+    first = [r for r in rows if r["update"] == 1]
+    lines = ["", "### ART's reward models (mean ± sd over seeds)", "",
+             "| quantity | value |", "|---|---|"]
+    for key, what in (
+        ("m_holdout_loss", "M on the source task: held-out MSE on D_T"),
+        ("m_holdout_target_var", "variance of the source reward on D_T's held-out part"),
+        ("m_holdout_nonzero_loss", "M on D_T, non-zero rewards only: MSE"),
+    ):
+        v, sd = mean(key, first)
+        lines.append(f"| {what} | {v:.5f} ± {sd:.5f} |")
+    for key, what in (
+        ("m_on_student_loss", "M alone on the student's data D_S (target reward): MSE"),
+        ("e_holdout_loss", "M + E on the target task: held-out MSE on D_S"),
+        ("e_holdout_nonzero_loss", "M + E on D_S, non-zero rewards only: MSE"),
+        ("teacher_model_return", "adapted teacher's return under M + E (last 10% of TTI)"),
+        ("teacher_target_return", "adapted teacher's return under the true target reward"),
+    ):
+        v, sd = mean(key, adapt_rows)
+        lines.append(f"| {what} | {v:.4f} ± {sd:.4f} |")
+    last = max(r["update"] for r in rows)
+    steps = [r["teacher_env_steps"] for r in rows if r["update"] == last]
+    n_adapt = len({r["update"] for r in adapt_rows})
+    lines.append(f"| adaptations per seed | {n_adapt} |")
+    lines.append(f"| teacher env steps per seed (not counted in the student's) | "
+                 f"{int(np.mean(steps)):,} |")
+    return lines
+
+
+def _timing_lines(out: Path, methods: list[str]) -> list[str]:
+    lines = ["", "### Wall time (s, all seeds together; first chunk of each kind includes "
+             "compilation)", "", "| method | init (ART: D_T + fit M) | student chunks | "
+             "chunks with adaptation | updates in them |", "|---|---|---|---|---|"]
+    for m in methods:
+        path = out / m / "timing.json"
+        if not path.exists():
+            continue
+        t = json.loads(path.read_text())
+        lines.append(f"| {m} | {t['init_s']:.1f} | {t['student_s']:.1f} | "
+                     f"{t['adapt_chunks_s']:.1f} | {t['adapt_chunk_updates']} |")
+    return lines
+
+
+def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: int = 500,
+           log=print) -> Path:
+    """Figures (fig3.png, fig4.png) and results.md for a finished compare directory."""
+    from artjax import curves, plots
+
+    reference, teacher_dir = teacher_return(base, "ideal", episodes)
+    source_return, source_dir = teacher_return(base, "non_adaptive", episodes)
+    refs = {"ideal teacher": reference, "source teacher (on target)": source_return}
+    title = f"{base.env}: student return on the target task ({base.seeds} seeds)"
+    plots.plot_returns(out, methods, out / "fig3.png", title, reference=refs, labels=LABELS)
+    advising = [m for m in methods if m not in ("no_advice", "random")]
+    if advising:
+        plots.plot_advice(out, advising, out / "fig4.png", f"{base.env}: advice probability")
+    extra = [
+        "", f"Teachers evaluated on the student's task over {episodes} episodes: ideal "
+        f"{reference:.3f} (`{teacher_dir}`), source {source_return:.3f} (`{source_dir}`).",
+        "Figures: `fig3.png` (return), `fig4.png` (advice probability).",
+    ]
+    if "art" in methods:
+        extra += _art_lines(out / "art")
+    extra += _timing_lines(out, methods)
+    path = curves.write_results(out, methods, reference, "the ideal teacher's return",
+                                extra_markdown="\n".join(extra) + "\n")
+    log(f"wrote {path}, {out / 'fig3.png'}")
+    return path

@@ -1,0 +1,110 @@
+"""The teacher store: trained teachers kept as ordinary run directories, keyed by env,
+task and config, trained once and loaded by every method that needs them.
+
+A teacher is a one-seed `artjax train` run (config.json, metrics.jsonl, orbax checkpoints)
+under `ROOT/<env>-<task>-<hash>/`, where ROOT is `$ARTJAX_TEACHERS` (default `teachers/`)
+and the hash covers the teacher's whole config, so a changed network or budget is a
+different teacher rather than a silently reused one. `artjax teacher --env usar --task
+source` trains (or finishes) one; advising methods find theirs here, or use `--teacher DIR`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+
+from artjax import config as config_lib
+from artjax.methods import Teacher
+
+TEACHER_SEED = 1000  # teachers' seeds, apart from the students' 0, 1, 2, ...
+ADVISING = ("non_adaptive", "ideal", "art")
+
+
+def store_root() -> Path:
+    return Path(os.environ.get("ARTJAX_TEACHERS", "teachers"))
+
+
+def teacher_config(env: str, task: str, steps: int = 0, root: Path | None = None):
+    """The config of the store's teacher for (env, task): the env preset, one seed."""
+    cfg = config_lib.preset(env)
+    cfg = replace(cfg, task=task, seeds=1, seed=TEACHER_SEED, method="no_advice",
+                  total_steps=steps or cfg.total_steps, teacher="")
+    data = config_lib.to_dict(cfg)
+    data.pop("out")
+    digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
+    out = (root or store_root()) / f"{env}-{task}-{digest}"
+    return config_lib.validate(replace(cfg, out=str(out)))
+
+
+def is_complete(run_dir: str | Path) -> bool:
+    """A finished run: its latest checkpoint is its last chunk."""
+    from artjax.runner import Checkpoints
+
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        return False
+    cfg = config_lib.load(cfg_path)
+    latest = Checkpoints(run_dir).latest()
+    return latest is not None and latest.name == f"chunk_{cfg.num_chunks:06d}"
+
+
+def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None,
+                   log=print) -> Path:
+    """The store's teacher for (env, task), trained first if missing (resumed if a
+    previous training stopped part-way)."""
+    from artjax import runner
+
+    cfg = teacher_config(env, task, steps, root)
+    run_dir = Path(cfg.out)
+    if is_complete(run_dir):
+        return run_dir
+    started = (run_dir / "config.json").exists()
+    log(f"teacher {env}/{task}: {'resuming' if started else 'training'} {run_dir} "
+        f"({cfg.total_steps:,} steps)")
+    runner.run(cfg, resume=started)
+    return run_dir
+
+
+def load_teacher(run_dir: str | Path) -> Teacher:
+    """The policy of a finished run (its first seed) as a Teacher."""
+    from artjax import runner
+
+    run_dir = Path(run_dir)
+    if not is_complete(run_dir):
+        raise runner.RunError(
+            f"teacher {run_dir} is not a finished run; finish it with "
+            f"`artjax train --resume {run_dir}` or train one with `artjax teacher`"
+        )
+    cfg, trainer, _, state = runner.load_run(run_dir)
+    params = jax.tree.map(lambda x: x[0], state.params)
+    return Teacher(network=trainer.network, params=params, task=cfg.task, run_dir=str(run_dir))
+
+
+def teacher_task(cfg) -> str:
+    """The task of the teacher a method advises from: the student's own for `ideal`."""
+    return cfg.task if cfg.method == "ideal" else cfg.teacher_task
+
+
+def resolve(cfg, log=print) -> Teacher | None:
+    """The teacher `cfg.method` needs (None for methods without one): `cfg.teacher` if
+    given, else the store's, trained first if missing."""
+    from artjax import runner
+
+    if cfg.method not in ADVISING:
+        return None
+    task = teacher_task(cfg)
+    if cfg.teacher:
+        teacher = load_teacher(cfg.teacher)
+        if cfg.method == "ideal" and teacher.task != cfg.task:
+            raise runner.RunError(
+                f"--teacher {cfg.teacher}: the ideal teacher must be trained on the student's "
+                f"task {cfg.task!r}, this one was trained on {teacher.task!r}"
+            )
+        return teacher
+    return load_teacher(ensure_teacher(cfg.env, task, cfg.teacher_steps, log=log))
