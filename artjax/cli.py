@@ -22,9 +22,16 @@ import time
 from pathlib import Path
 
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
-PARTS = ("teachers",)
-PLANNED = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8", "fig11", "fig12", "table_d")
-SCALES = {"cpu": {"episodes": 200}, "paper": {"episodes": 1000}}
+PARTS = ("teachers", "fig11", "fig3")
+PLANNED = ("fig5", "fig6", "fig7", "fig8", "fig12", "table_d")
+# fig3 = Fig. 3 and 4 for USAR (Skiing and Pacman when their envs land); fig11 = navigation.
+SCALES = {
+    "cpu": {"episodes": 200, "seeds": 5, "navigation_steps": 300_000,
+            "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000},
+    "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
+              "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000},
+}
+COMPARE_PARTS = {"fig11": "navigation", "fig3": "usar"}
 
 
 def _enable_compile_cache() -> None:
@@ -60,11 +67,36 @@ def cmd_reproduce(args) -> int:
             print("[teachers] the authors' shipped policies in our environments")
             reference.run(out, episodes=scale["episodes"], log=lambda s: print(s, flush=True))
             print(f"[teachers] wrote {out / 'authors_teachers.md'}")
+        elif part in COMPARE_PARTS:
+            from artjax import runner
+
+            try:
+                _reproduce_compare(part, COMPARE_PARTS[part], scale, out)
+            except runner.RunError as e:
+                raise SystemExit(f"artjax reproduce [{part}]: {e}") from None
     missing = [p for p in PLANNED if p not in only]
     if missing and not args.only:
         print(f"not available yet: {', '.join(missing)}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _reproduce_compare(part: str, env: str, scale: dict, out: Path) -> None:
+    """ART vs non-adaptive vs ideal vs no advice on one env (finished runs are skipped)."""
+    from dataclasses import replace
+
+    from artjax import compare
+    from artjax import config as C
+
+    base = C.preset(env)
+    steps = scale[f"{env}_steps"]
+    base = replace(base, seeds=scale["seeds"], total_steps=steps, chunk_updates=5,
+                   teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(out / part))
+    methods = ["art", "non_adaptive", "ideal", "no_advice"]
+    print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x {steps:,} steps")
+    compare.run_methods(C.validate(base), methods, out / part,
+                        log=lambda s: print(f"[{part}] {s}", flush=True))
+    compare.report(base, methods, out / part, episodes=scale["episodes"])
 
 
 def _config_flags(ap: argparse.ArgumentParser, cls, prefix: str = "") -> list[str]:

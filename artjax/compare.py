@@ -37,6 +37,7 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
     for m in methods:
         cfg = method_config(base, m, out)
         run_dir = Path(cfg.out)
+        _check_same_config(cfg, run_dir)
         if teachers.is_complete(run_dir):
             log(f"[{m}] finished earlier: {run_dir}")
             continue
@@ -44,6 +45,25 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
         log(f"[{m}] {'resuming' if resume else 'training'} {cfg.seeds} seeds x "
             f"{cfg.total_steps:,} steps -> {run_dir}")
         runner.run(cfg, resume=resume, log=log)
+
+
+def _check_same_config(cfg, run_dir: Path) -> None:
+    """A run directory from a different config is never reused or resumed by mistake."""
+    from artjax import runner
+
+    path = run_dir / "config.json"
+    if not path.exists():
+        return
+    old = config_lib.to_dict(config_lib.load(path))
+    new = config_lib.to_dict(cfg)
+    for name in ("teacher", "ideal_teacher"):  # resolved by the run itself
+        old.pop(name, None), new.pop(name, None)
+    if old != new:
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise runner.RunError(
+            f"{run_dir} holds a run with a different config (fields {', '.join(diff)}); "
+            "choose another --out or delete it"
+        )
 
 
 def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: int = 777):

@@ -154,7 +154,8 @@ class RunConfig:
     advice: AdviceConfig = field(default_factory=AdviceConfig)
     reward_model: RewardModelConfig = field(default_factory=RewardModelConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
-    teacher: str = ""  # teacher run directory; "" = the teacher store's default for the method
+    teacher: str = ""  # the source teacher's run directory; "" = the teacher store's
+    ideal_teacher: str = ""  # the `ideal` method's teacher (trained on `task`); "" = the store's
     teacher_task: str = "source"  # the task of the (non-ideal) teacher
     teacher_steps: int = 0  # steps to train a missing teacher; 0 = the env preset's total_steps
 

@@ -104,7 +104,7 @@ def plot_returns(
         ax.fill_between(c.steps, lo, hi, color=col, alpha=0.2, lw=0)
     for i, (label, value) in enumerate((reference or {}).items()):
         ax.axhline(value, color="black", lw=1.0, alpha=0.7,
-                   ls=REFERENCE_STYLES[i % len(REFERENCE_STYLES)], label=f"{label} ({value:g})")
+                   ls=REFERENCE_STYLES[i % len(REFERENCE_STYLES)], label=f"{label} ({value:.3g})")
     ax.set_xlim(left=0)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
     return _save(fig, out_png)

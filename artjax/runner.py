@@ -158,8 +158,10 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     from artjax import teachers
 
     teacher = teachers.resolve(cfg, log=log)
-    if teacher is not None and not cfg.teacher:
-        cfg = replace(cfg, teacher=teacher.run_dir)  # config.json names the teacher used
+    if teacher is not None and not teachers.teacher_dir_of(cfg):
+        # config.json names the teacher used
+        field = "ideal_teacher" if cfg.method == "ideal" else "teacher"
+        cfg = replace(cfg, **{field: teacher.run_dir})
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         config_lib.save(cfg, cfg_path)
@@ -300,7 +302,8 @@ def load_run(run_dir: str | Path):
     env_params = env.task(cfg.task)
     from artjax import teachers
 
-    teacher = teachers.load_teacher(cfg.teacher) if cfg.method in teachers.ADVISING else None
+    teacher = (teachers.load_teacher(teachers.teacher_dir_of(cfg))
+               if cfg.method in teachers.ADVISING else None)
     trainer = make_train(env, cfg, teacher)
     init = jax.vmap(lambda k: trainer.init(k, env_params))
     state = Checkpoints(run_dir).restore(jax.eval_shape(init, seed_keys(cfg)))

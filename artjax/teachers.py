@@ -86,25 +86,33 @@ def load_teacher(run_dir: str | Path) -> Teacher:
     return Teacher(network=trainer.network, params=params, task=cfg.task, run_dir=str(run_dir))
 
 
+def teacher_dir_of(cfg) -> str:
+    """The teacher directory a run's config names for its method ("" for none)."""
+    return cfg.ideal_teacher if cfg.method == "ideal" else cfg.teacher
+
+
 def teacher_task(cfg) -> str:
     """The task of the teacher a method advises from: the student's own for `ideal`."""
     return cfg.task if cfg.method == "ideal" else cfg.teacher_task
 
 
 def resolve(cfg, log=print) -> Teacher | None:
-    """The teacher `cfg.method` needs (None for methods without one): `cfg.teacher` if
-    given, else the store's, trained first if missing."""
+    """The teacher `cfg.method` needs (None for methods without one): `cfg.teacher` (for
+    `ideal`: `cfg.ideal_teacher`) if given, else the store's, trained first if missing."""
     from artjax import runner
 
     if cfg.method not in ADVISING:
         return None
     task = teacher_task(cfg)
-    if cfg.teacher:
-        teacher = load_teacher(cfg.teacher)
-        if cfg.method == "ideal" and teacher.task != cfg.task:
+    given = cfg.ideal_teacher if cfg.method == "ideal" else cfg.teacher
+    if given:
+        teacher = load_teacher(given)
+        if teacher.task != task:
+            flag = "--ideal-teacher" if cfg.method == "ideal" else "--teacher"
+            what = ("the ideal teacher must be trained on the student's task" if
+                    cfg.method == "ideal" else "the teacher must be trained on teacher_task")
             raise runner.RunError(
-                f"--teacher {cfg.teacher}: the ideal teacher must be trained on the student's "
-                f"task {cfg.task!r}, this one was trained on {teacher.task!r}"
+                f"{flag} {given}: {what} {task!r}; this one was trained on {teacher.task!r}"
             )
         return teacher
     return load_teacher(ensure_teacher(cfg.env, task, cfg.teacher_steps, log=log))

@@ -10,12 +10,15 @@ from artjax import cli
     [
         (["train", "--env", "nowhere"], "env: unknown env 'nowhere'"),
         (["train", "--env", "usar", "--task", "x"], "task: unknown task 'x' for env 'usar'"),
-        (["train", "--method", "art"], "method: unknown method 'art'; known: no_advice"),
+        (["train", "--method", "dagger"], "method: unknown method 'dagger'; known: no_advice"),
         (["train", "--ppo.minibatch-size", "300"], "ppo.minibatch_size: 300 does not divide"),
         (["train", "--total-steps", "-5"], "total_steps: must be positive"),
         (["train", "--seeds", "many"], "seeds: expected int"),
         (["train", "--config", "/nonexistent.json"], "does not exist"),
         (["reproduce", "--only", "fig99"], "unknown part"),
+        (["compare", "--methods", "art,dagger"], "unknown method(s) dagger"),
+        (["compare", "--advice.decay", "cosine"], "advice.decay: unknown value 'cosine'"),
+        (["teacher", "--env", "nowhere"], "env: no preset for 'nowhere'"),
         (["evaluate", "/nonexistent", "--episodes", "0"], "--episodes must be positive"),
     ],
 )

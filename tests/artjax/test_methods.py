@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import envs
+from artjax import compare, methods, ppo, runner, teachers
 from artjax import config as C
-from artjax import methods, ppo, runner, teachers
 from artjax.train import UpdateFlags, make_train
 from tests.artjax.helpers import tiny_config
 
@@ -81,20 +81,22 @@ def _fake_teacher(env, cfg):
 def test_each_method_runs_end_to_end(method, teacher_dirs, tmp_path):
     teacher = "" if method in ("no_advice", "random") else str(
         teacher_dirs["target" if method == "ideal" else "source"])
-    cfg = tiny_config(tmp_path / method, method=method, teacher=teacher)
+    field = "ideal_teacher" if method == "ideal" else "teacher"
+    cfg = tiny_config(tmp_path / method, method=method, **{field: teacher})
     runner.run(cfg, progress=False)
     rows = _rows(tmp_path / method)
     assert len(rows) == 2 * 8
     if method in ("non_adaptive", "ideal"):
         fractions = [r["advised_fraction"] for r in rows]
         assert all(0.5 < f < 1.0 for f in fractions[:2])  # p = 0.8 at the start
-        assert json.loads((tmp_path / method / "config.json").read_text())["teacher"] == teacher
+        assert json.loads((tmp_path / method / "config.json").read_text())[field] == teacher
     else:
         assert "advised_fraction" not in rows[0]
 
 
 def test_ideal_rejects_a_source_teacher(teacher_dirs, tmp_path):
-    cfg = tiny_config(tmp_path / "bad", method="ideal", teacher=str(teacher_dirs["source"]))
+    cfg = tiny_config(tmp_path / "bad", method="ideal",
+                      ideal_teacher=str(teacher_dirs["source"]))
     with pytest.raises(runner.RunError, match="ideal teacher must be trained"):
         runner.run(cfg, progress=False)
     assert not (tmp_path / "bad" / "metrics.jsonl").exists()
@@ -109,20 +111,34 @@ def test_iftp_one_without_decay_advises_every_step(teacher_dirs, tmp_path):
 
 
 @pytest.mark.slow
-def test_art_runs_fits_models_and_counts_teacher_steps(teacher_dirs, tmp_path):
-    cfg = tiny_art(tmp_path / "art", teacher_dirs["source"])
-    runner.run(cfg, progress=False)
-    rows = _rows(tmp_path / "art")
+def test_compare_art_and_no_advice_with_report(teacher_dirs, tmp_path):
+    """ART fits its models and counts the teacher's steps apart; compare writes the
+    figures and results.md, skips finished runs and refuses a changed config."""
+    out = tmp_path / "cmp"
+    base = tiny_art(out, teacher_dirs["source"], ideal_teacher=str(teacher_dirs["target"]))
+    compare.run_methods(base, ["art", "no_advice"], out, log=lambda s: None)
+    rows = _rows(out / "art")
     assert len(rows) == 16
     adapted = [r for r in rows if r["e_holdout_loss"] is not None]
     assert {r["update"] for r in adapted} == {2}  # the one adaptation
-    teacher_batch = cfg.adapt.teacher_ppo.batch_size
+    teacher_batch = base.adapt.teacher_ppo.batch_size
     for r in rows:
         assert r["teacher_env_steps"] == (2 * teacher_batch if r["update"] >= 2 else 0)
-        assert r["env_steps"] == r["update"] * cfg.ppo.batch_size  # the student's own count
+        assert r["env_steps"] == r["update"] * base.ppo.batch_size  # the student's own count
         assert r["m_holdout_loss"] is not None and np.isfinite(r["m_holdout_loss"])
-    timing = json.loads((tmp_path / "art" / "timing.json").read_text())
+    timing = json.loads((out / "art" / "timing.json").read_text())
     assert timing["adaptations"] == 1
+
+    compare.report(base, ["art", "no_advice"], out, episodes=16, log=lambda s: None)
+    for name in ("fig3.png", "fig4.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (out / "results.md").read_text()
+    assert "| art |" in text and "| no_advice |" in text and "ART's reward models" in text
+    logs = []
+    compare.run_methods(base, ["art", "no_advice"], out, log=logs.append)
+    assert all("finished earlier" in line for line in logs)
+    with pytest.raises(runner.RunError, match="different config"):
+        compare.run_methods(replace(base, seeds=3), ["no_advice"], out, log=lambda s: None)
 
 
 def test_art_chunks_trace_once_per_plan(teacher_dirs):
