@@ -136,6 +136,15 @@ def _timing_lines(out: Path, methods: list[str]) -> list[str]:
     return lines
 
 
+def biased_steps(cfg: config_lib.RunConfig) -> int:
+    """Env steps per seed during which episode returns are survivorship-biased: until
+    every env has run a whole episode limit (`num_envs x max_steps`)."""
+    import envs
+
+    env = envs.make(cfg.env)
+    return cfg.ppo.num_envs * int(env.task(cfg.task).max_steps)
+
+
 def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: int = 500,
            log=print) -> Path:
     """Figures (fig3.png, fig4.png) and results.md for a finished compare directory."""
@@ -145,7 +154,9 @@ def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: 
     source_return, source_dir = teacher_return(base, "non_adaptive", episodes)
     refs = {"ideal teacher": reference, "source teacher (on target)": source_return}
     title = f"{base.env}: student return on the target task ({base.seeds} seeds)"
-    plots.plot_returns(out, methods, out / "fig3.png", title, reference=refs, labels=LABELS)
+    min_steps = biased_steps(base)
+    plots.plot_returns(out, methods, out / "fig3.png", title, reference=refs, labels=LABELS,
+                       min_steps=min_steps)
     advising = [m for m in methods if m not in ("no_advice", "random")]
     if advising:
         plots.plot_advice(out, advising, out / "fig4.png", f"{base.env}: advice probability")
@@ -158,6 +169,6 @@ def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: 
         extra += _art_lines(out / "art")
     extra += _timing_lines(out, methods)
     path = curves.write_results(out, methods, reference, "the ideal teacher's return",
-                                extra_markdown="\n".join(extra) + "\n")
+                                extra_markdown="\n".join(extra) + "\n", min_steps=min_steps)
     log(f"wrote {path}, {out / 'fig3.png'}")
     return path

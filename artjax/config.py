@@ -109,7 +109,10 @@ class RewardModelConfig:
     of samples with a non-zero target (sparse rewards: the authors up-weighted them; 1 = plain
     MSE). `teacher_steps` is omega, the teacher's own steps collected in its task for D_T;
     `buffer_size` the student samples kept for D_S (a ring buffer on the device).
-    `rounding` "round" rounds M + E to the nearest integer as the authors did in USAR.
+    `rounding` "round" rounds M + E to the nearest integer and `binarize` fits both models
+    to 1[r > 0] instead of r, as the authors did in USAR (together they turn M + E into an
+    event indicator, which leaves no small spurious reward for the teacher to farm; rounding
+    alone would round USAR's decayed rubble reward, < 0.5, to 0).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -122,6 +125,7 @@ class RewardModelConfig:
     teacher_steps: int = 50_000
     buffer_size: int = 65_536
     rounding: str = "none"
+    binarize: bool = False
 
 
 @dataclass(frozen=True)

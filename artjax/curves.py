@@ -260,6 +260,15 @@ def _stat(per_seed: np.ndarray) -> dict[str, Any]:
     }
 
 
+def from_step(curves: Curves, min_steps: int) -> Curves:
+    """The curves from env step `min_steps` on. Early updates are biased: the first
+    episodes to end are the short ones (in USAR the successful ones), so a return curve's
+    first `num_envs x max_steps` steps overstate the policy."""
+    keep = np.asarray(curves.steps) >= min_steps
+    return curves._replace(steps=np.asarray(curves.steps)[keep],
+                           values=np.asarray(curves.values)[:, keep])
+
+
 def summarise(curves: Curves, reference: float | None = None) -> dict[str, Any]:
     """AUC, final return and steps to 90% of `reference`, per seed and as mean [95% CI].
 
@@ -303,12 +312,14 @@ def _nanmean(v: np.ndarray) -> float:
 
 def summarise_compare(
     compare_dir: str | Path, methods: list[str], reference: float | None,
-    smooth_episodes: int | None = 100,
+    smooth_episodes: int | None = 100, min_steps: int = 0,
 ) -> dict[str, dict[str, Any]]:
-    """`summarise` of each method's smoothed return curve in `compare_dir/<method>/`."""
+    """`summarise` of each method's smoothed return curve in `compare_dir/<method>/`, from
+    env step `min_steps` on."""
     compare_dir = Path(compare_dir)
     return {
-        m: summarise(load_metric(compare_dir / m, "return_mean", smooth_episodes), reference)
+        m: summarise(from_step(load_metric(compare_dir / m, "return_mean", smooth_episodes),
+                               min_steps), reference)
         for m in methods
     }
 
@@ -327,7 +338,7 @@ def _cell(stat: dict[str, Any], steps: bool = False) -> str:
 
 
 def _table(summaries: dict[str, dict[str, Any]], reference: float | None,
-           reference_label: str, smooth_episodes: int | None) -> str:
+           reference_label: str, smooth_episodes: int | None, min_steps: int = 0) -> str:
     ns = sorted({s["n_seeds"] for s in summaries.values()})
     n_text = f"n = {ns[0]} seeds" if len(ns) == 1 else "n = seeds per method (last column)"
     smooth = (f"mean return of the last {smooth_episodes} episodes" if smooth_episodes
@@ -335,6 +346,9 @@ def _table(summaries: dict[str, dict[str, Any]], reference: float | None,
     head = (f"Mean over seeds with its 95% percentile bootstrap CI over seeds "
             f"[lo, hi] ({n_text}, {N_BOOT} resamples); curves: {smooth}; AUC = average "
             f"return over training; final = last {FINAL_FRACTION:.0%} of updates.")
+    if min_steps:
+        head += (f" Statistics from env step {min_steps:,} on (before it the first episodes "
+                 "to end, the short ones, bias the returns).")
     cols = ["method", "AUC", "final return"]
     if reference is not None:
         goal = threshold(reference)
@@ -357,11 +371,11 @@ def _table(summaries: dict[str, dict[str, Any]], reference: float | None,
 
 def results_table(
     compare_dir: str | Path, methods: list[str], reference: float | None,
-    reference_label: str = "reference", smooth_episodes: int | None = 100,
+    reference_label: str = "reference", smooth_episodes: int | None = 100, min_steps: int = 0,
 ) -> str:
     """A Markdown table: one row per method, AUC / final / steps to 90% as mean [lo, hi]."""
-    summaries = summarise_compare(compare_dir, methods, reference, smooth_episodes)
-    return _table(summaries, reference, reference_label, smooth_episodes)
+    summaries = summarise_compare(compare_dir, methods, reference, smooth_episodes, min_steps)
+    return _table(summaries, reference, reference_label, smooth_episodes, min_steps)
 
 
 def _json_safe(x: Any) -> Any:
@@ -377,13 +391,13 @@ def _json_safe(x: Any) -> Any:
 def write_results(
     compare_dir: str | Path, methods: list[str], reference: float | None,
     reference_label: str = "reference", extra_markdown: str = "",
-    smooth_episodes: int | None = 100,
+    smooth_episodes: int | None = 100, min_steps: int = 0,
 ) -> Path:
     """Write `results.md` (table + `extra_markdown`) and `results.json` (same numbers, NaN
     as null) into `compare_dir`; returns the path of `results.md`."""
     compare_dir = Path(compare_dir)
-    summaries = summarise_compare(compare_dir, methods, reference, smooth_episodes)
-    table = _table(summaries, reference, reference_label, smooth_episodes)
+    summaries = summarise_compare(compare_dir, methods, reference, smooth_episodes, min_steps)
+    table = _table(summaries, reference, reference_label, smooth_episodes, min_steps)
     md = "# Results\n\n" + table
     if extra_markdown:
         md += "\n" + extra_markdown.rstrip("\n") + "\n"
@@ -394,6 +408,7 @@ def write_results(
                "n_boot": N_BOOT},
         "metric": "return_mean",
         "smooth_episodes": smooth_episodes,
+        "min_steps": min_steps,
         "final_fraction": FINAL_FRACTION,
         "reference": None if reference is None else {
             "label": reference_label, "value": float(reference),

@@ -168,7 +168,7 @@ class ART(FixedTeacher):
                               k_dt_roll, length)
         d_t = reward_model.Samples(
             obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
-            reward=traj.reward.reshape(-1),
+            reward=self._targets(traj.reward.reshape(-1)),
         )
         m_params = reward_model.init_params(self.reward_net, k_m, d_t.obs[:1])
         m_params, m_metrics = reward_model.fit(self.reward_net, m_params, d_t, None, k_fit, rm)
@@ -192,6 +192,13 @@ class ART(FixedTeacher):
             reward=traj.reward.reshape(-1),
         )
         return mstate.replace(buffer=reward_model.buffer_add(mstate.buffer, samples))
+
+    def _targets(self, reward):
+        """The reward models' regression targets: the rewards, or with `binarize` (the
+        authors' USAR variant) 1 where r > 0 and 0 elsewhere."""
+        if self.config.reward_model.binarize:
+            return (reward > 0).astype(jnp.float32)
+        return reward
 
     def error(self, mstate: ARTState, obs, action):
         """E(s, a), the learned correction of M toward the student's reward (eq. 3)."""
@@ -218,6 +225,7 @@ class ART(FixedTeacher):
         rm = self.config.reward_model
         tc = self.teacher_cfg
         data = reward_model.buffer_samples(mstate.buffer)
+        data = data._replace(reward=self._targets(data.reward))
         valid = reward_model.buffer_valid(mstate.buffer)
         m_pred = self.reward_net.apply(mstate.m_params, data.obs, data.action)
         residual = data.reward - m_pred

@@ -24,6 +24,38 @@ def _dense(features: int, scale: float = 1.0) -> nn.Dense:
     )
 
 
+class Conv2x2(nn.Module):
+    """A 2x2, stride-1, VALID convolution computed as one matrix product: the four shifted
+    views of the input are concatenated along channels (im2col) and multiplied by the kernel
+    reshaped to (4 C, out). Same parameters (`kernel` (2, 2, C, out), `bias`), the same
+    initialisation and the same result as `nn.Conv(out, (2, 2), padding="VALID")`; on the
+    CPU, XLA's convolutions for these small kernels (the backward pass above all) ran at a
+    small fraction of its matrix-product speed."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        patches = jnp.concatenate(
+            [x[..., :-1, :-1, :], x[..., :-1, 1:, :], x[..., 1:, :-1, :], x[..., 1:, 1:, :]],
+            axis=-1,
+        )
+        return patches @ kernel.reshape(4 * c, self.features) + bias
+
+
+def max_pool_2x2(x: jax.Array) -> jax.Array:
+    """2x2, stride-2 max-pooling (VALID, an odd last row/column dropped) as a reshape and a
+    max: `nn.max_pool`'s result, with a cheaper backward pass than XLA's select-and-scatter
+    on the CPU."""
+    *lead, h, w, c = x.shape
+    h2, w2 = h // 2, w // 2
+    x = x[..., : 2 * h2, : 2 * w2, :].reshape((*lead, h2, 2, w2, 2, c))
+    return x.max(axis=(-4, -2))
+
+
 class Tower(nn.Module):
     """Observation encoder + dense layers, ending in `out` linear units."""
 
@@ -40,10 +72,10 @@ class Tower(nn.Module):
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
-                x = nn.Conv(c, (2, 2), padding="VALID")(x)
+                x = Conv2x2(c, name=f"Conv_{i}")(x)
                 x = nn.relu(x)
                 if cfg.kind == "authors_cnn" and i == 0:
-                    x = nn.max_pool(x, (2, 2), strides=(2, 2))
+                    x = max_pool_2x2(x)
             x = x.reshape((*x.shape[:-3], -1))
         elif cfg.kind != "objects":
             x = x.reshape((*x.shape[: x.ndim - self.obs_rank], -1))

@@ -87,10 +87,11 @@ def _save(fig, out_png: str | Path) -> Path:
 def plot_returns(
     compare_dir: str | Path, methods: list[str], out_png: str | Path, title: str,
     reference: dict[str, float] | None = None, labels: dict[str, str] | None = None,
-    smooth_episodes: int | None = 100,
+    smooth_episodes: int | None = 100, min_steps: int = 0,
 ) -> Path:
     """Student return vs env steps per method: mean over seeds, shaded 95% bootstrap band,
-    dashed horizontal lines at the `reference` returns (label -> value). Fig. 3 style."""
+    dashed horizontal lines at the `reference` returns (label -> value). Fig. 3 style.
+    Curves start at env step `min_steps` (see `curves.from_step`)."""
     compare_dir = Path(compare_dir)
     names = {**LABELS, **(labels or {})}
     data = {m: _rows(compare_dir, m) for m in methods}  # check every path before drawing
@@ -98,6 +99,7 @@ def plot_returns(
     for m in methods:
         c = curves_lib.curves_from_rows(data[m], "return_mean", smooth_episodes,
                                         source=str(compare_dir / m / "metrics.jsonl"))
+        c = curves_lib.from_step(c, min_steps)
         mean, lo, hi = curves_lib.band(c)
         col = colour(m)
         ax.plot(c.steps, mean, color=col, lw=1.8, label=f"{names.get(m, m)} (n={len(c.seeds)})")

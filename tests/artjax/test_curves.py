@@ -253,3 +253,13 @@ def test_results_without_reference(tmp_path):
     assert data["reference"] is None and "steps_to_threshold" not in data["methods"]["art"]
     with pytest.raises(ValueError, match=re.escape(str(tmp_path / "ideal"))):
         curves.results_table(tmp_path, ["art", "ideal"], reference=None)
+
+
+def test_from_step_drops_the_biased_start():
+    c = curves.Curves(steps=np.array([100, 200, 300, 400]),
+                      values=np.array([[0.9, 0.1, 0.2, 0.3], [0.8, 0.2, 0.3, 0.4]]), seeds=[0, 1])
+    cut = curves.from_step(c, 250)
+    np.testing.assert_array_equal(cut.steps, [300, 400])
+    s = curves.summarise(cut, reference=0.4)
+    assert math.isnan(s["steps_to_threshold"]["per_seed"][0])  # seed 0 never reaches 0.4 - 0.04
+    assert s["steps_to_threshold"]["per_seed"][1] == 400  # not 100: the biased start is gone

@@ -206,3 +206,15 @@ def test_with_exact_error_model_the_teacher_sees_the_target_reward(teacher_dirs)
     # and M alone (E = 0 at init) does not: it learned the source goal
     _, m_traj = ppo.rollout(*args, reward_fn=art.reward_fn(mstate))
     assert float(jnp.abs(m_traj.reward - true_traj.reward).max()) > 0.3
+
+
+def test_binarized_targets_are_event_indicators():
+    env = envs.make("navigation")
+    cfg = replace(C.preset("navigation"), method="art")
+    teacher = _fake_teacher(env, cfg)
+    r = jnp.array([0.0, 0.3, -1.0, 1.2])
+    plain = methods.ART(env, cfg, teacher, env.task("source"))
+    np.testing.assert_array_equal(plain._targets(r), r)
+    binary = methods.ART(env, replace(cfg, reward_model=replace(cfg.reward_model, binarize=True)),
+                         teacher, env.task("source"))
+    np.testing.assert_array_equal(binary._targets(r), [0.0, 1.0, 0.0, 1.0])

@@ -50,3 +50,32 @@ def test_flop_counts():
     assert count_flops(mlp, (17, 17, 3), 7) == expect
     authors = count_flops(C.NetworkConfig(kind="authors_cnn", hidden=()), (17, 17, 3), 7)
     assert 5e6 < authors < 2e7
+
+
+def test_conv2x2_equals_flax_conv():
+    """The im2col convolution gives nn.Conv's result with nn.Conv's parameters."""
+    import flax.linen as nn
+
+    from artjax.networks import Conv2x2
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 17, 17, 5))
+    conv = nn.Conv(8, (2, 2), padding="VALID")
+    params = conv.init(jax.random.PRNGKey(1), x)
+    ours = Conv2x2(8)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(
+        jnp.shape, params)
+    np.testing.assert_allclose(ours.apply(params, x), conv.apply(params, x), rtol=1e-5,
+                               atol=1e-5)
+    g_ours = jax.grad(lambda p: ours.apply(p, x).sum())(params)
+    g_flax = jax.grad(lambda p: conv.apply(p, x).sum())(params)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g_ours,
+                 g_flax)
+
+
+def test_max_pool_2x2_equals_flax_max_pool():
+    import flax.linen as nn
+
+    from artjax.networks import max_pool_2x2
+
+    x = jax.random.normal(jax.random.PRNGKey(2), (2, 17, 16, 3))
+    np.testing.assert_array_equal(max_pool_2x2(x), nn.max_pool(x, (2, 2), strides=(2, 2)))
