@@ -82,10 +82,13 @@ class AdviceConfig:
     "adr") or `max(0, iftp - ads * (t - burn_in))` ("ads"); p = 0 from `cutoff` on.
     `coin` "env" draws the advice coin per environment per step, "batch" one per step for all
     envs (the authors' per-worker coin). `log_prob` is what PPO stores as the behaviour
-    log-probability of an advised step: "student" (the student's log-probability of the
-    executed action, SPEC.md step 5), "sampled" (of the action the student had sampled: the
-    authors' bias, to reproduce them) or "mixture" (log of the behaviour mixture
-    (1 - p) pi_S + p pi_T, the exact correction).
+    log-probability of a step: "mixture" (default: the log of the behaviour actually run,
+    (1 - p) pi_S + p pi_T, the exact correction), "student" (the student's log-probability
+    of the executed action, SPEC.md step 5's choice) or "sampled" (of the action the student
+    had sampled: the authors' bias, to reproduce them). The default departs from SPEC.md on
+    measurement: on USAR, "student" collapsed the student's entropy and left it at 0.27
+    return after advice stopped, against 1.02 with "mixture" and 0.49 without advice
+    (benchmarks/RESULTS.md, "ART and its baselines").
     """
 
     initial_rate: float = 0.0
@@ -96,7 +99,7 @@ class AdviceConfig:
     ads: float = 0.0
     cutoff: int = 300_000
     coin: str = "env"
-    log_prob: str = "student"
+    log_prob: str = "mixture"
 
 
 @dataclass(frozen=True)

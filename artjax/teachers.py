@@ -3,9 +3,10 @@ task and config, trained once and loaded by every method that needs them.
 
 A teacher is a one-seed `artjax train` run (config.json, metrics.jsonl, orbax checkpoints)
 under `ROOT/<env>-<task>-<hash>/`, where ROOT is `$ARTJAX_TEACHERS` (default `teachers/`)
-and the hash covers the teacher's whole config, so a changed network or budget is a
-different teacher rather than a silently reused one. `artjax teacher --env usar --task
-source` trains (or finishes) one; advising methods find theirs here, or use `--teacher DIR`.
+and the hash covers the config fields its training depends on (`TRAINING_FIELDS`), so a
+changed network or budget is a different teacher rather than a silently reused one.
+`artjax teacher --env usar --task source` trains (or finishes) one; advising methods find
+theirs here, or use `--teacher DIR`.
 """
 
 from __future__ import annotations
@@ -34,11 +35,19 @@ def teacher_config(env: str, task: str, steps: int = 0, root: Path | None = None
     cfg = config_lib.preset(env)
     cfg = replace(cfg, task=task, seeds=1, seed=TEACHER_SEED, method="no_advice",
                   total_steps=steps or cfg.total_steps, teacher="")
-    data = config_lib.to_dict(cfg)
-    data.pop("out")
-    digest = hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
+    digest = teacher_hash(cfg)
     out = (root or store_root()) / f"{env}-{task}-{digest}"
     return config_lib.validate(replace(cfg, out=str(out)))
+
+
+# The fields a teacher's training depends on; the hash ignores the rest (advice, reward
+# models, adaptation, paths), so a new student-side option does not orphan stored teachers.
+TRAINING_FIELDS = ("env", "task", "seeds", "seed", "total_steps", "chunk_updates", "ppo")
+
+
+def teacher_hash(cfg) -> str:
+    data = {k: v for k, v in config_lib.to_dict(cfg).items() if k in TRAINING_FIELDS}
+    return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def is_complete(run_dir: str | Path) -> bool:
