@@ -24,7 +24,7 @@ def test_presets_validate_and_match_spec():
     [
         (dict(env="usr"), "env: unknown env 'usr'; known envs: usar"),
         (dict(task="nope"), "task: unknown task 'nope' for env 'navigation'; known tasks"),
-        (dict(method="art"), "method: unknown method 'art'; known: no_advice"),
+        (dict(method="dagger"), "method: unknown method 'dagger'; known: no_advice, random"),
         (dict(total_steps=0), "total_steps: must be positive"),
         (dict(total_steps=100), "total_steps: 100 is less than one batch"),
         (dict(seeds=-1), "seeds: must be positive"),
@@ -79,3 +79,32 @@ def test_overrides_parse_strings():
         C.override(cfg, {"seeds": "many"})
     with pytest.raises(C.ConfigError, match="ppo.nope: unknown field"):
         C.override(cfg, {"ppo.nope": 1})
+
+
+@pytest.mark.parametrize(
+    "section, change, match",
+    [
+        ("reward_model", dict(rounding="floor"), "reward_model.rounding"),
+        ("reward_model", dict(holdout=1.0), "reward_model.holdout"),
+        ("reward_model", dict(teacher_steps=0), "reward_model.teacher_steps"),
+        ("reward_model", dict(network="cnn"), "reward_model.network"),
+        ("adapt", dict(iterations=0), "adapt.iterations"),
+        ("adapt", dict(start=-5), "adapt.start"),
+        ("adapt", dict(teacher_ppo=C.PPOConfig(num_envs=3, rollout_length=5, minibatch_size=4)),
+         "adapt.teacher_ppo.minibatch_size: 4 does not divide"),
+    ],
+)
+def test_bad_teaching_fields_are_named(section, change, match):
+    base = C.preset("navigation")
+    cfg = replace(base, method="art", **{section: replace(getattr(base, section), **change)})
+    with pytest.raises(C.ConfigError, match=match):
+        C.validate(cfg)
+
+
+def test_teaching_checks():
+    base = replace(C.preset("usar"), method="art")
+    with pytest.raises(C.ConfigError, match="reward_model.buffer_size: 100 is smaller"):
+        C.validate(replace(base, reward_model=replace(base.reward_model, buffer_size=100)))
+    with pytest.raises(C.ConfigError, match="teacher_task: unknown task 'x'"):
+        C.validate(replace(base, teacher_task="x"))
+    assert C.from_dict(C.to_dict(C.validate(base))) == base  # the new sections round-trip
