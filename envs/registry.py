@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 from envs.core import Environment
 from envs.navigation import Navigation
+from envs.pacman import Pacman
 from envs.usar import USAR
 
 # name -> (class, constructor defaults)
@@ -13,6 +14,7 @@ _REGISTRY: dict[str, tuple[Callable[..., Environment], dict]] = {
     "usar": (USAR, {"num_rubble": 1}),
     "usar10": (USAR, {"num_rubble": 10}),
     "navigation": (Navigation, {}),
+    "pacman": (Pacman, {}),
 }
 
 

@@ -7,11 +7,12 @@ import envs
 
 
 def test_names_and_make():
-    assert set(envs.names()) >= {"usar", "usar10", "navigation"}
+    assert set(envs.names()) >= {"usar", "usar10", "navigation", "pacman"}
+    actions = {"usar": 7, "usar10": 7, "navigation": 7, "pacman": 4}  # MiniGrid's 7; N/S/E/W
     for name in envs.names():
         env = envs.make(name)
         assert env.name == name
-        assert env.num_actions == 7
+        assert env.num_actions == actions[name]
         assert env.default_params is not None
         assert len(env.event_names) >= 1
 
