@@ -125,7 +125,7 @@ def _train_config(args):
 
     flags = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
     env = flags.get("env") or (C.load(args.config).env if args.config else "navigation")
-    cfg = C.preset(env) if env in ("navigation", "usar", "usar10") else C.RunConfig(env=env)
+    cfg = C.preset(env) if env in C.PRESET_ENVS else C.RunConfig(env=env)
     if args.config:
         cfg = C.override(cfg, _flatten(C.to_dict(C.load(args.config))))
     return C.validate(C.override(cfg, flags))

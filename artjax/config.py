@@ -15,6 +15,7 @@ from typing import Any
 
 METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
+PRESET_ENVS = ("navigation", "usar", "usar10", "pacman")
 
 
 class ConfigError(ValueError):
@@ -219,6 +220,26 @@ def preset(env: str) -> RunConfig:
         ppo=usar10_ppo,
         advice=AdviceConfig(burn_in=0, iftp=0.5, decay="ads", ads=5e-7, cutoff=1_000_000),
         adapt=replace(presets["usar"].adapt, teacher_ppo=replace(usar_ppo, lr=1.5e-3)),
+    )
+    # Pacman (SPEC.md, the code's values where paper and code differ): 24 binary features,
+    # a 64x64 MLP; batch 1000 = 10 envs x 100 steps, minibatch 100, 10 epochs.
+    pacman_ppo = PPOConfig(
+        lr=1e-3, lr_schedule=((0, 1e-3), (200_000, 5e-5), (500_000, 1e-6)), gae_lambda=0.7,
+        entropy_coef=0.012, entropy_schedule=((0, 0.012), (500_000, 0.006)), num_envs=10,
+        rollout_length=100, minibatch_size=100, num_epochs=10,
+        network=NetworkConfig(kind="mlp", hidden=(64, 64)),
+    )
+    presets["pacman"] = RunConfig(
+        env="pacman", total_steps=1_000_000, ppo=pacman_ppo,
+        advice=AdviceConfig(burn_in=0, iftp=0.83, decay="adr", adr=0.99996, cutoff=40_000),
+        adapt=AdaptConfig(
+            start=1_000, window=2_000, every=500, iterations=150,
+            teacher_ppo=replace(
+                pacman_ppo, lr=6e-4, lr_schedule=((0, 6e-4), (750_000, 5e-5)), gae_lambda=0.8,
+                num_envs=50, minibatch_size=500,
+            ),
+        ),
+        reward_model=RewardModelConfig(network="mlp", teacher_steps=20_000, buffer_size=40_000),
     )
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")

@@ -108,3 +108,12 @@ def test_teaching_checks():
     with pytest.raises(C.ConfigError, match="teacher_task: unknown task 'x'"):
         C.validate(replace(base, teacher_task="x"))
     assert C.from_dict(C.to_dict(C.validate(base))) == base  # the new sections round-trip
+
+
+def test_every_preset_validates_and_pacman_follows_spec():
+    for env in C.PRESET_ENVS:
+        C.validate(replace(C.preset(env), method="art"))
+    p = C.preset("pacman")
+    assert (p.ppo.batch_size, p.ppo.minibatch_size, p.ppo.num_epochs, p.ppo.gae_lambda) == (
+        1000, 100, 10, 0.7)
+    assert p.adapt.teacher_ppo.batch_size == 5000 and p.advice.cutoff == 40_000
