@@ -76,8 +76,11 @@ def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: i
     opt = torch.optim.Adam(agent.parameters(), lr=2e-3, eps=1e-5)
     gamma, lam, clip, vf_clip, kl_coeff = 0.99, 0.8, 0.2, 10.0, 0.5
     times = []
-    for _ in range(updates):
+    ep_ret = np.zeros(num_envs, np.float64)
+    curve = []  # (env steps, mean return of the episodes that ended in the update)
+    for u in range(updates):
         t0 = time.perf_counter()
+        finished = []
         xs, masks, acts, logps, olds, vals, rews, dones = [], [], [], [], [], [], [], []
         with torch.no_grad():
             for _ in range(steps):
@@ -91,6 +94,10 @@ def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: i
                 mask = info["action_mask"].astype(bool)
                 rews.append(torch.from_numpy(np.asarray(r, np.float32)))
                 dones.append(torch.from_numpy(term | trunc))
+                ep_ret += r
+                ended = term | trunc
+                finished += list(ep_ret[ended])
+                ep_ret[ended] = 0.0
             _, last = agent(agent.encode(obs), torch.from_numpy(mask))
             adv = torch.zeros(steps, num_envs)
             gae = torch.zeros(num_envs)
@@ -126,5 +133,8 @@ def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: i
                 nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
                 opt.step()
         times.append(time.perf_counter() - t0)
+        curve.append(((u + 1) * steps * num_envs,
+                      float(np.mean(finished)) if finished else float("nan"), len(finished)))
     timed = times[1:] or times
-    return {"steps_per_s": steps * num_envs / float(np.median(timed)), "update_s": timed}
+    return {"steps_per_s": steps * num_envs / float(np.median(timed)), "update_s": timed,
+            "curve": curve}
