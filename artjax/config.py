@@ -116,7 +116,9 @@ class RewardModelConfig:
     `rounding` "round" rounds M + E to the nearest integer and `binarize` fits both models
     to 1[r > 0] instead of r, as the authors did in USAR (together they turn M + E into an
     event indicator, which leaves no small spurious reward for the teacher to farm; rounding
-    alone would round USAR's decayed rubble reward, < 0.5, to 0).
+    alone would round USAR's decayed rubble reward, < 0.5, to 0). `scale_targets` fits in
+    units of the targets' RMS (for rewards in the thousands, as Pacman's; the model still
+    predicts in the original units).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -130,6 +132,7 @@ class RewardModelConfig:
     buffer_size: int = 65_536
     rounding: str = "none"
     binarize: bool = False
+    scale_targets: bool = False
 
 
 @dataclass(frozen=True)
@@ -239,7 +242,8 @@ def preset(env: str) -> RunConfig:
                 num_envs=50, minibatch_size=500,
             ),
         ),
-        reward_model=RewardModelConfig(network="mlp", teacher_steps=20_000, buffer_size=40_000),
+        reward_model=RewardModelConfig(network="mlp", teacher_steps=20_000, buffer_size=40_000,
+                                       scale_targets=True),
     )
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")

@@ -173,7 +173,9 @@ class ART(FixedTeacher):
         m_params = reward_model.init_params(self.reward_net, k_m, d_t.obs[:1])
         m_params, m_metrics = reward_model.fit(self.reward_net, m_params, d_t, None, k_fit, rm)
         # E starts at exactly 0 (a zero output layer): before its first fit, M + E = M.
-        e_params = _zero_head(reward_model.init_params(self.reward_net, k_e, d_t.obs[:1]))
+        e_params = reward_model.scale_head(
+            reward_model.init_params(self.reward_net, k_e, d_t.obs[:1]), 0.0
+        )
         obs, st, mask = reset(k_env, env_params, n)
         buffer = reward_model.buffer_init(rm.buffer_size, env.observation_shape, obs.dtype)
         return ARTState(
@@ -287,14 +289,6 @@ class ART(FixedTeacher):
 
     def state_metrics(self, mstate: ARTState):
         return {**mstate.m_metrics, "teacher_env_steps": mstate.env_steps}
-
-
-def _zero_head(params):
-    """The reward net's params with its scalar output layer (the last Dense) set to 0."""
-    layers = dict(params["params"])
-    head = max(layers, key=lambda n: int(n.split("_")[-1]))
-    layers[head] = jax.tree.map(jnp.zeros_like, layers[head])
-    return {**params, "params": layers}
 
 
 def make_method(env, config: RunConfig, teacher: Teacher | None, source_params=None):

@@ -53,6 +53,15 @@ class RewardNet(nn.Module):
         return _dense(1)(x)[..., 0]
 
 
+def scale_head(params: Any, factor: jax.Array) -> Any:
+    """`params` with the scalar output layer (the last Dense) multiplied by `factor`, which
+    multiplies the network's output by `factor`."""
+    layers = dict(params["params"])
+    head = max(layers, key=lambda n: int(n.split("_")[-1]))
+    layers[head] = jax.tree.map(lambda x: x * factor, layers[head])
+    return {**params, "params": layers}
+
+
 def init_params(net: RewardNet, key: jax.Array, obs_example: jax.Array) -> Any:
     """Fresh parameters of `net`; `obs_example` is one observation or a batch of them."""
     obs = jnp.asarray(obs_example)
@@ -209,6 +218,17 @@ def fit(
     holdout_idx, train_idx = perm[:num_holdout], perm[num_holdout:]
 
     opt = optax.adam(cfg.lr)
+    original_targets = targets
+    scale = jnp.float32(1.0)
+    if cfg.scale_targets:
+        # Train in units of the targets' RMS over the valid training samples, with the
+        # output layer rescaled to match; rescaling it back after training makes the model
+        # predict in the original units exactly (the head is linear).
+        v = valid[train_idx].astype(jnp.float32)
+        rms = jnp.sqrt(jnp.sum(v * targets[train_idx] ** 2) / jnp.maximum(v.sum(), 1.0))
+        scale = jnp.maximum(rms, 1e-6)
+        targets = targets / scale
+        params = scale_head(params, 1.0 / scale)
 
     def loss_fn(p, idx):
         pred = net.apply(p, samples.obs[idx], samples.action[idx])
@@ -238,6 +258,9 @@ def fit(
     epoch_keys = jax.random.split(epochs_key, cfg.epochs)
     (params, _), epoch_losses = jax.lax.scan(epoch, (params, opt.init(params)), epoch_keys)
     train_loss = epoch_losses[-1] if cfg.epochs > 0 else jnp.float32(0.0)
+    params = scale_head(params, scale)
+    train_loss = train_loss * scale**2
+    targets = original_targets
 
     # Held-out scores with the final parameters.
     h_target = targets[holdout_idx]

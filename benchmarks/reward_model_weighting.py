@@ -49,7 +49,7 @@ def collect(env, params, teacher, key, steps, num_envs=64):
 def main() -> int:
     import envs
     from artjax import config as C
-    from artjax import methods, reward_model, teachers
+    from artjax import reward_model, teachers
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--teacher", required=True, help="a USAR source-task teacher run directory")
@@ -75,7 +75,7 @@ def main() -> int:
             m0 = reward_model.init_params(net, k_m, d_t.obs[:1])
             m, mm = fit(m0, d_t, k_m)
             residual = d_s.reward - net.apply(m, d_s.obs, d_s.action)
-            e0 = methods._zero_head(reward_model.init_params(net, k_e, d_t.obs[:1]))
+            e0 = reward_model.scale_head(reward_model.init_params(net, k_e, d_t.obs[:1]), 0.0)
             _, em = fit(e0, d_s, k_e, residual, d_s.reward)
             row = {"seed": seed, "nonzero_weight": w,
                    "d_t_nonzero_fraction": float(np.mean(np.asarray(d_t.reward) != 0)),

@@ -307,3 +307,32 @@ def test_adapted_reward_sums_and_rounds():
     assert not np.allclose(rounded, total) and len(np.unique(rounded)) > 1
     with pytest.raises(ValueError, match="rounding"):
         adapted_reward(net, m_params, e_params, data.obs, data.action, rounding="floor")
+
+
+@pytest.mark.timeout(120)
+def test_scaled_targets_fit_rewards_in_the_thousands():
+    """Rewards x 5000 (Pacman's scale): with `scale_targets` the fit is as good relative to
+    the target variance as at unit scale and predicts in the original units; plain MSE with
+    the same lr and epochs is far worse."""
+    from dataclasses import replace
+
+    from artjax.reward_model import scale_head
+
+    data = grid_data(jax.random.PRNGKey(0), 4096, r_source)
+    big = data._replace(reward=data.reward * 5000.0)
+    net = RewardNet(TINY, NUM_ACTIONS, 3)
+    _, m_unit = fit_fresh(net, TINY, data, jax.random.PRNGKey(1))
+    scaled = replace(TINY, scale_targets=True)
+    params, m_scaled = fit_fresh(net, scaled, big, jax.random.PRNGKey(1))
+    _, m_plain = fit_fresh(net, TINY, big, jax.random.PRNGKey(1))
+    rel = {k: float(m["holdout_loss"] / m["holdout_target_var"])
+           for k, m in (("unit", m_unit), ("scaled", m_scaled), ("plain", m_plain))}
+    print(rel)
+    assert rel["scaled"] < 2 * rel["unit"] + 0.01
+    assert rel["plain"] > 5 * rel["scaled"]
+    test = grid_data(jax.random.PRNGKey(2), 1024, r_source)
+    pred = net.apply(params, test.obs, test.action)
+    assert mse(pred, test.reward * 5000.0) < 0.1 * float(jnp.var(test.reward * 5000.0))
+    # scale_head multiplies the output exactly
+    doubled = net.apply(scale_head(params, 2.0), test.obs, test.action)
+    np.testing.assert_allclose(doubled, 2.0 * pred, rtol=1e-5, atol=1e-3)
