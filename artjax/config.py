@@ -264,43 +264,16 @@ def validate(cfg: RunConfig) -> RunConfig:
         )
     if cfg.method not in METHODS:
         raise ConfigError(f"method: unknown method {cfg.method!r}; known: {', '.join(METHODS)}")
-    p = cfg.ppo
     for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
-    for name in ("num_envs", "rollout_length", "minibatch_size", "num_epochs"):
-        if getattr(p, name) <= 0:
-            raise ConfigError(f"ppo.{name}: must be positive, got {getattr(p, name)}")
-    if p.batch_size % p.minibatch_size:
-        raise ConfigError(
-            f"ppo.minibatch_size: {p.minibatch_size} does not divide the batch "
-            f"num_envs x rollout_length = {p.num_envs} x {p.rollout_length} = {p.batch_size}; "
-            "pick a divisor"
-        )
+    p = cfg.ppo
+    _validate_ppo(p, "ppo.")
     if cfg.total_steps < p.batch_size:
         raise ConfigError(
             f"total_steps: {cfg.total_steps} is less than one batch ({p.batch_size} steps); "
             "raise total_steps or shrink ppo.num_envs / ppo.rollout_length"
         )
-    for name in ("lr", "gamma", "clip", "vf_clip"):
-        if getattr(p, name) <= 0:
-            raise ConfigError(f"ppo.{name}: must be positive, got {getattr(p, name)}")
-    if not 0 <= p.gae_lambda <= 1 or not 0 < p.gamma <= 1:
-        raise ConfigError("ppo.gamma must be in (0, 1] and ppo.gae_lambda in [0, 1]")
-    for name in ("lr_schedule", "entropy_schedule"):
-        sched = getattr(p, name)
-        steps = [s for s, _ in sched]
-        if steps != sorted(steps) or (sched and steps[0] != 0):
-            raise ConfigError(
-                f"ppo.{name}: give (step, value) pairs starting at step 0 in increasing order, "
-                f"got {sched}"
-            )
-    if p.network.kind not in NETWORKS:
-        raise ConfigError(
-            f"ppo.network.kind: unknown network {p.network.kind!r}; known: {', '.join(NETWORKS)}"
-        )
-    if p.network.activation not in ("tanh", "relu"):
-        raise ConfigError("ppo.network.activation: use 'tanh' or 'relu'")
     if cfg.teacher_task not in tasks:
         raise ConfigError(
             f"teacher_task: unknown task {cfg.teacher_task!r} for env {cfg.env!r}; known tasks: "
@@ -312,6 +285,40 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_reward_model(cfg)
     _validate_adapt(cfg)
     return cfg
+
+
+def _validate_ppo(p: PPOConfig, prefix: str) -> None:
+    """The checks of one PPOConfig (the student's `ppo.`, the teacher's
+    `adapt.teacher_ppo.`), naming fields with `prefix`."""
+    for name in ("num_envs", "rollout_length", "minibatch_size", "num_epochs"):
+        if getattr(p, name) <= 0:
+            raise ConfigError(f"{prefix}{name}: must be positive, got {getattr(p, name)}")
+    if p.batch_size % p.minibatch_size:
+        raise ConfigError(
+            f"{prefix}minibatch_size: {p.minibatch_size} does not divide the batch "
+            f"num_envs x rollout_length = {p.num_envs} x {p.rollout_length} = {p.batch_size}; "
+            "pick a divisor"
+        )
+    for name in ("lr", "gamma", "clip", "vf_clip"):
+        if getattr(p, name) <= 0:
+            raise ConfigError(f"{prefix}{name}: must be positive, got {getattr(p, name)}")
+    if not 0 <= p.gae_lambda <= 1 or not 0 < p.gamma <= 1:
+        raise ConfigError(f"{prefix}gamma must be in (0, 1] and {prefix}gae_lambda in [0, 1]")
+    for name in ("lr_schedule", "entropy_schedule"):
+        sched = getattr(p, name)
+        steps = [s for s, _ in sched]
+        if steps != sorted(steps) or (sched and steps[0] != 0):
+            raise ConfigError(
+                f"{prefix}{name}: give (step, value) pairs starting at step 0 in increasing "
+                f"order, got {sched}"
+            )
+    if p.network.kind not in NETWORKS:
+        raise ConfigError(
+            f"{prefix}network.kind: unknown network {p.network.kind!r}; known: "
+            f"{', '.join(NETWORKS)}"
+        )
+    if p.network.activation not in ("tanh", "relu"):
+        raise ConfigError(f"{prefix}network.activation: use 'tanh' or 'relu'")
 
 
 def _validate_reward_model(cfg: RunConfig) -> None:
@@ -344,15 +351,7 @@ def _validate_adapt(cfg: RunConfig) -> None:
     for name in ("window", "every", "iterations"):
         if getattr(a, name) <= 0:
             raise ConfigError(f"adapt.{name}: must be positive, got {getattr(a, name)}")
-    t = a.teacher_ppo
-    for name in ("num_envs", "rollout_length", "minibatch_size", "num_epochs"):
-        if getattr(t, name) <= 0:
-            raise ConfigError(f"adapt.teacher_ppo.{name}: must be positive, got {getattr(t, name)}")
-    if t.batch_size % t.minibatch_size:
-        raise ConfigError(
-            f"adapt.teacher_ppo.minibatch_size: {t.minibatch_size} does not divide the teacher's "
-            f"batch {t.num_envs} x {t.rollout_length} = {t.batch_size}; pick a divisor"
-        )
+    _validate_ppo(a.teacher_ppo, "adapt.teacher_ppo.")
 
 
 # --- JSON ----------------------------------------------------------------------------------

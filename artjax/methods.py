@@ -244,16 +244,9 @@ class ART(FixedTeacher):
 
         def iteration(ms: ARTState, _):
             k_roll, k_upd, k_next = jax.random.split(ms.key, 3)
-            policy, value_fn = self._teacher_fns(ms.params)
-            (env_state, obs, mask), traj = ppo.rollout(
-                self.env, env_params, policy, value_fn, ms.env_state, ms.obs, ms.mask, k_roll,
-                tc.rollout_length, reward_fn=reward_fn,
-            )
-            batch = ppo.make_batch(traj, value_fn(obs), tc)
-            entropy_coef = ppo.piecewise(tc.entropy_schedule, tc.entropy_coef, ms.env_steps)
-            params, opt_state, m = ppo.ppo_update(
-                ms.params, ms.opt_state, self.teacher_optimizer, self.teacher.network.apply,
-                batch, k_upd, tc, ms.kl_coeff, entropy_coef,
+            ms, traj, m = ppo.iteration(
+                self.env, env_params, self.teacher.network, self.teacher_optimizer, tc, ms,
+                ms.env_steps, k_roll, k_upd, reward_fn=reward_fn,
             )
             episodes = traj.episode_done.sum()
             # Returns under the model reward M + E and, for the record, under the true
@@ -262,11 +255,7 @@ class ART(FixedTeacher):
             true_return = jnp.where(
                 episodes > 0, traj.episode_return.sum() / jnp.maximum(episodes, 1), NAN
             )
-            ms = ms.replace(
-                params=params, opt_state=opt_state, env_state=env_state, obs=obs, mask=mask,
-                kl_coeff=ppo.adapt_kl_coeff(ms.kl_coeff, m["kl"], tc), key=k_next,
-                env_steps=ms.env_steps + tc.batch_size,
-            )
+            ms = ms.replace(key=k_next, env_steps=ms.env_steps + tc.batch_size)
             return ms, (model_return, true_return, m["kl"])
 
         mstate, (model_ret, true_ret, kl) = jax.lax.scan(

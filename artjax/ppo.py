@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import PPOConfig
+from artjax.networks import ActorCritic
 
 
 class Transition(NamedTuple):
@@ -233,6 +234,38 @@ def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: P
         epoch, (params, opt_state), jax.random.split(key, cfg.num_epochs)
     )
     return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+
+def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_steps,
+              k_roll, k_upd, action_fn: Callable | None = None,
+              reward_fn: Callable | None = None):
+    """One PPO iteration of a `learner` (a struct with `params`, `opt_state`, `env_state`,
+    `obs`, `mask`, `kl_coeff` and `.replace`: the student's TrainState, the ART teacher's
+    state): collect `cfg.rollout_length` steps, GAE, the update, RLlib's KL rule.
+    `env_steps` (the learner's steps so far) reads the entropy schedule. Returns
+    `(learner, traj, metrics)`; metrics are `ppo_update`'s plus `entropy_coef`."""
+
+    def policy(obs, mask):
+        return network.apply(learner.params, obs, mask)
+
+    def value_fn(obs):
+        return network.apply(learner.params, obs, method=ActorCritic.value)
+
+    (env_state, obs, mask), traj = rollout(
+        env, env_params, policy, value_fn, learner.env_state, learner.obs, learner.mask,
+        k_roll, cfg.rollout_length, action_fn=action_fn, reward_fn=reward_fn,
+    )
+    batch = make_batch(traj, value_fn(obs), cfg)
+    entropy_coef = piecewise(cfg.entropy_schedule, cfg.entropy_coef, env_steps)
+    params, opt_state, m = ppo_update(
+        learner.params, learner.opt_state, optimizer, network.apply, batch, k_upd, cfg,
+        learner.kl_coeff, entropy_coef,
+    )
+    learner = learner.replace(
+        params=params, opt_state=opt_state, env_state=env_state, obs=obs, mask=mask,
+        kl_coeff=adapt_kl_coeff(learner.kl_coeff, m["kl"], cfg),
+    )
+    return learner, traj, {**m, "entropy_coef": entropy_coef}
 
 
 def adapt_kl_coeff(kl_coeff, kl, cfg: PPOConfig):

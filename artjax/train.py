@@ -16,6 +16,7 @@ as nested scans, never a `lax.cond` around the adaptation (under `vmap` both bra
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, NamedTuple
 
 import jax
@@ -101,6 +102,11 @@ class Trainer:
         """Updates after which the teacher adapts. As the authors' inner loop: an update
         whose step count t exceeds the last trigger by more than ILTF resets the trigger, and
         adapts if TTST < t < TTST + window (so USAR, batch 8192: 106k, 115k, 123k)."""
+        return self._adaptation_updates
+
+    @cached_property
+    def _adaptation_updates(self) -> tuple[int, ...]:
+        # Computed once: `flags` asks for it for every update of every chunk plan.
         if not self.method.adapts:
             return ()
         a, b = self.config.adapt, self.config.ppo.batch_size
@@ -160,12 +166,6 @@ class Trainer:
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         mstate = state.method_state
 
-        def policy(obs, mask):
-            return net.apply(state.params, obs, mask)
-
-        def value_fn(obs):
-            return net.apply(state.params, obs, method=ActorCritic.value)
-
         action_fn = None
         if flags.advise:
             advice_cfg = self.config.advice
@@ -176,18 +176,12 @@ class Trainer:
                 adv = mix_actions(k, p, logits, sampled, t_logits, advice_cfg)
                 return adv.action, adv.log_prob, adv.advised
 
-        (env_state, obs, mask), traj = ppo.rollout(
-            self.env, env_params, policy, value_fn, state.env_state, state.obs, state.mask,
-            k_roll, cfg.rollout_length, action_fn=action_fn,
+        learner, traj, m = ppo.iteration(
+            self.env, env_params, net, self.optimizer, cfg, state, state.env_steps, k_roll,
+            k_upd, action_fn=action_fn,
         )
         if flags.record:
             mstate = method.record(mstate, traj)
-        batch = ppo.make_batch(traj, value_fn(obs), cfg)
-        entropy_coef = ppo.piecewise(cfg.entropy_schedule, cfg.entropy_coef, state.env_steps)
-        params, opt_state, m = ppo.ppo_update(
-            state.params, state.opt_state, self.optimizer, net.apply, batch, k_upd, cfg,
-            state.kl_coeff, entropy_coef,
-        )
         if flags.adapt:
             k_adapt = jax.random.fold_in(key, 11)
             mstate, adapt_metrics = method.adapt(mstate, k_adapt, env_params)
@@ -206,7 +200,6 @@ class Trainer:
             "episodes": episodes,
             "kl_coeff": state.kl_coeff,
             "lr": ppo.piecewise(cfg.lr_schedule, cfg.lr, state.env_steps),
-            "entropy_coef": entropy_coef,
             **m,
             **adapt_metrics,
             **method.state_metrics(mstate),
@@ -217,10 +210,8 @@ class Trainer:
                 else jnp.float32(0.0)
             )
             metrics["advised_fraction"] = traj.advised.mean(dtype=jnp.float32)
-        new_state = state.replace(
-            params=params, opt_state=opt_state, env_state=env_state, obs=obs, mask=mask,
-            key=key, kl_coeff=ppo.adapt_kl_coeff(state.kl_coeff, m["kl"], cfg),
-            update=state.update + 1, env_steps=env_steps, method_state=mstate,
+        new_state = learner.replace(
+            key=key, update=state.update + 1, env_steps=env_steps, method_state=mstate,
         )
         return new_state, {k: metrics[k] for k in self.metric_names}
 
