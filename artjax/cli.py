@@ -24,14 +24,19 @@ from pathlib import Path
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
 PARTS = ("teachers", "fig11", "fig3")
 PLANNED = ("fig5", "fig6", "fig7", "fig8", "fig12", "table_d")
-# fig3 = Fig. 3 and 4 for USAR (Skiing and Pacman when their envs land); fig11 = navigation.
+# Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
+# one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
     "cpu": {"episodes": 200, "seeds": 5, "navigation_steps": 300_000,
-            "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000},
+            "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
+            "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000},
     "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
-              "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000},
+              "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000,
+              "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000},
 }
-COMPARE_PARTS = {"fig11": "navigation", "fig3": "usar"}
+# Part -> the envs it compares the four methods on, each in `OUT/PART/ENV/` (fig3 = the
+# paper's Fig. 3 and 4; Skiing joins when its env lands; fig11 = navigation).
+COMPARE_PARTS = {"fig11": ("navigation",), "fig3": ("usar", "pacman")}
 
 
 def _enable_compile_cache() -> None:
@@ -70,10 +75,11 @@ def cmd_reproduce(args) -> int:
         elif part in COMPARE_PARTS:
             from artjax import runner
 
-            try:
-                _reproduce_compare(part, COMPARE_PARTS[part], scale, out)
-            except runner.RunError as e:
-                raise SystemExit(f"artjax reproduce [{part}]: {e}") from None
+            for env in COMPARE_PARTS[part]:
+                try:
+                    _reproduce_compare(part, env, scale, out)
+                except runner.RunError as e:
+                    raise SystemExit(f"artjax reproduce [{part}/{env}]: {e}") from None
     missing = [p for p in PLANNED if p not in only]
     if missing and not args.only:
         print(f"not available yet: {', '.join(missing)}")
@@ -90,13 +96,14 @@ def _reproduce_compare(part: str, env: str, scale: dict, out: Path) -> None:
 
     base = C.preset(env)
     steps = scale[f"{env}_steps"]
+    where = out / part / env
     base = replace(base, seeds=scale["seeds"], total_steps=steps, chunk_updates=5,
-                   teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(out / part))
+                   teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(where))
     methods = ["art", "non_adaptive", "ideal", "no_advice"]
     print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x {steps:,} steps")
-    compare.run_methods(C.validate(base), methods, out / part,
-                        log=lambda s: print(f"[{part}] {s}", flush=True))
-    compare.report(base, methods, out / part, episodes=scale["episodes"])
+    compare.run_methods(C.validate(base), methods, where,
+                        log=lambda s: print(f"[{part}/{env}] {s}", flush=True))
+    compare.report(base, methods, where, episodes=scale["episodes"])
 
 
 def _config_flags(ap: argparse.ArgumentParser, cls, prefix: str = "") -> list[str]:

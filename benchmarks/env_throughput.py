@@ -1,4 +1,7 @@
-"""Environment steps per second: the JAX envs vs a plain NumPy + gymnasium USAR.
+"""Environment steps per second: the JAX envs vs their peers, side by side.
+
+Peers: a plain NumPy + gymnasium USAR for `usar`, and Jumanji's PacMan-v1 (the nearest JAX
+Pac-Man; `benchmarks/peers/jumanji_pacman.py`, the `bench` extra) for `pacman`.
 
 Each env runs `--steps` steps of uniformly random legal actions at each batch size, inside
 one jitted `lax.scan` over a `vmap` of `env.step` (auto-reset included). Compile time is
@@ -7,6 +10,7 @@ reported separately; throughput is the median of `--repeats` timed runs. The pee
 side in the same process.
 
     python benchmarks/env_throughput.py                 # all envs, 64..4096
+    python benchmarks/env_throughput.py --envs pacman   # ours vs Jumanji's PacMan
     python benchmarks/env_throughput.py --envs usar --sizes 1024 --markdown
 """
 
@@ -28,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
+from benchmarks.peers import jumanji_pacman  # noqa: E402
 from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
 
 
@@ -59,6 +64,20 @@ def jax_runner(env, params, num_envs: int, num_steps: int):
 def time_jax(env_name: str, num_envs: int, num_steps: int, repeats: int) -> dict:
     env = envs.make(env_name)
     run = jax_runner(env, env.default_params, num_envs, num_steps)
+    return {"impl": "jax", "env": env_name, **_time_jitted(run, num_envs, num_steps, repeats)}
+
+
+def time_jumanji(num_envs: int, num_steps: int, repeats: int) -> dict:
+    run = jumanji_pacman.runner(num_envs, num_steps)
+    return {
+        "impl": "jumanji",
+        "env": "PacMan-v1",
+        **_time_jitted(run, num_envs, num_steps, repeats),
+    }
+
+
+def _time_jitted(run, num_envs: int, num_steps: int, repeats: int) -> dict:
+    """Compile once (timed), then the median of `repeats` runs with fresh keys."""
     t0 = time.perf_counter()
     run(jax.random.key(0)).block_until_ready()
     compile_s = time.perf_counter() - t0
@@ -68,8 +87,6 @@ def time_jax(env_name: str, num_envs: int, num_steps: int, repeats: int) -> dict
         run(jax.random.key(i + 1)).block_until_ready()
         times.append(time.perf_counter() - t0)
     return {
-        "impl": "jax",
-        "env": env_name,
         "num_envs": num_envs,
         "steps_per_s": num_envs * num_steps / statistics.median(times),
         "compile_s": compile_s,
@@ -116,7 +133,7 @@ def machine() -> str:
 
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--envs", default="usar,usar10,navigation")
+    ap.add_argument("--envs", default="usar,usar10,navigation,pacman")
     ap.add_argument("--sizes", default="64,256,1024,4096")
     ap.add_argument("--steps", type=int, default=200, help="steps per timed run (JAX)")
     ap.add_argument("--peer-steps", type=int, default=20, help="steps per timed run (NumPy)")
@@ -126,7 +143,7 @@ def main(argv=None) -> list[dict]:
     sizes = [int(s) for s in args.sizes.split(",")]
     rows = []
     print(f"machine: {machine()}")
-    print(f"{'impl':>16} {'env':>11} {'envs':>6} {'steps/s':>12} {'compile s':>10} {'vs numpy':>9}")
+    print(f"{'impl':>16} {'env':>11} {'envs':>6} {'steps/s':>12} {'compile s':>10} {'ratio':>9}")
     for n in sizes:
         peer = None
         if "usar" in args.envs.split(","):
@@ -135,10 +152,22 @@ def main(argv=None) -> list[dict]:
             print(f"{peer['impl']:>16} {'usar':>11} {n:>6} {peer['steps_per_s']:>12,.0f}")
         for name in args.envs.split(","):
             row = time_jax(name, n, args.steps, args.repeats)
+            ratio = ""
             if peer is not None and name == "usar":
                 row["ratio_vs_numpy"] = row["steps_per_s"] / peer["steps_per_s"]
+                ratio = f"{row['ratio_vs_numpy']:.1f}x numpy"
+            if name == "pacman" and jumanji_pacman.available():
+                jum = time_jumanji(n, args.steps, args.repeats)
+                rows.append(jum)
+                print(
+                    f"{'jumanji':>16} {'PacMan-v1':>11} {n:>6} {jum['steps_per_s']:>12,.0f} "
+                    f"{jum['compile_s']:>10.2f}"
+                )
+                row["ratio_vs_jumanji"] = row["steps_per_s"] / jum["steps_per_s"]
+                ratio = f"{row['ratio_vs_jumanji']:.1f}x jumanji"
+            elif name == "pacman":
+                print("(jumanji not installed: pip install -e '.[bench]' for the Pacman peer)")
             rows.append(row)
-            ratio = f"{row['ratio_vs_numpy']:.1f}x" if "ratio_vs_numpy" in row else ""
             print(
                 f"{'jax':>16} {name:>11} {n:>6} {row['steps_per_s']:>12,.0f} "
                 f"{row['compile_s']:>10.2f} {ratio:>9}"
