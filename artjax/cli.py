@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
-PARTS = ("teachers", "fig11", "fig3")
-PLANNED = ("fig5", "fig6", "fig7", "fig8", "fig12", "table_d")
+PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12")
+PLANNED = ("fig6", "fig7", "fig8", "table_d")
 # Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
@@ -34,9 +34,27 @@ SCALES = {
               "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000,
               "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000},
 }
-# Part -> the envs it compares the four methods on, each in `OUT/PART/ENV/` (fig3 = the
-# paper's Fig. 3 and 4; Skiing joins when its env lands; fig11 = navigation).
-COMPARE_PARTS = {"fig11": ("navigation",), "fig3": ("usar", "pacman")}
+FOUR = ("art", "non_adaptive", "ideal", "no_advice")
+BASELINES = ("art", "iaa", "kickstarting", "distill_reward", "finetune", "random")
+JOINT = ("art", "art_joint", "non_adaptive")
+# Part -> its comparisons: (env, methods, figure, advice figure, table). All of an env's
+# runs share `OUT/ENV/METHOD/` (a method in several figures trains once); the figures and
+# tables are written next to them, `OUT/ENV/FIGURE.png` and `OUT/ENV/TABLE.md`. Fig. 3/4:
+# the four methods; Fig. 5: the transfer baselines; Fig. 11: navigation (left: the four
+# methods, right: the baselines); Fig. 12: the joint-data reward model. Skiing joins when
+# its env lands.
+COMPARE_PARTS = {
+    "fig11": (("navigation", FOUR, "fig11", "fig11_advice", "fig11"),
+              ("navigation", BASELINES, "fig11_baselines", "fig11_baselines_advice",
+               "fig11_baselines")),
+    "fig3": (("usar", FOUR, "fig3", "fig4", "fig3"),
+             ("pacman", FOUR, "fig3", "fig4", "fig3")),
+    "fig5": (("usar", BASELINES, "fig5", "fig5_advice", "fig5"),
+             ("pacman", BASELINES, "fig5", "fig5_advice", "fig5")),
+    "fig12": (("usar", JOINT, "fig12", "fig12_advice", "fig12"),
+              ("pacman", JOINT, "fig12", "fig12_advice", "fig12"),
+              ("navigation", JOINT, "fig12", "fig12_advice", "fig12")),
+}
 
 
 def _enable_compile_cache() -> None:
@@ -75,9 +93,10 @@ def cmd_reproduce(args) -> int:
         elif part in COMPARE_PARTS:
             from artjax import runner
 
-            for env in COMPARE_PARTS[part]:
+            for env, methods, figure, advice_figure, table in COMPARE_PARTS[part]:
                 try:
-                    _reproduce_compare(part, env, scale, out)
+                    _reproduce_compare(part, env, list(methods), scale, out,
+                                       (figure, advice_figure, table))
                 except runner.RunError as e:
                     raise SystemExit(f"artjax reproduce [{part}/{env}]: {e}") from None
     missing = [p for p in PLANNED if p not in only]
@@ -87,8 +106,10 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-def _reproduce_compare(part: str, env: str, scale: dict, out: Path) -> None:
-    """ART vs non-adaptive vs ideal vs no advice on one env (finished runs are skipped)."""
+def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out: Path,
+                       names: tuple[str, str, str]) -> None:
+    """`methods` on one env (finished runs, e.g. of another part, are skipped), then the
+    part's figure and table."""
     from dataclasses import replace
 
     from artjax import compare
@@ -96,14 +117,15 @@ def _reproduce_compare(part: str, env: str, scale: dict, out: Path) -> None:
 
     base = C.preset(env)
     steps = scale[f"{env}_steps"]
-    where = out / part / env
+    where = out / env
     base = replace(base, seeds=scale["seeds"], total_steps=steps, chunk_updates=5,
                    teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(where))
-    methods = ["art", "non_adaptive", "ideal", "no_advice"]
     print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x {steps:,} steps")
     compare.run_methods(C.validate(base), methods, where,
                         log=lambda s: print(f"[{part}/{env}] {s}", flush=True))
-    compare.report(base, methods, where, episodes=scale["episodes"])
+    figure, advice_figure, table = names
+    compare.report(base, methods, where, episodes=scale["episodes"], figure=figure,
+                   advice_figure=advice_figure, table=table)
 
 
 def _config_flags(ap: argparse.ArgumentParser, cls, prefix: str = "") -> list[str]:

@@ -23,6 +23,9 @@ from artjax import config as config_lib
 LABELS = {
     "art": "ART", "non_adaptive": "non-adaptive teacher", "ideal": "ideal teacher",
     "no_advice": "no advice", "random": "random init (no advice)",
+    "art_joint": "ART, joint-data reward model", "finetune": "finetune",
+    "kickstarting": "kickstarting", "distill_reward": "distillation reward",
+    "iaa": "IAA",
 }
 
 
@@ -83,7 +86,7 @@ def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: 
     return float(np.mean(stats["episode_return"])), teacher.run_dir
 
 
-def _art_lines(run_dir: Path) -> list[str]:
+def _art_lines(run_dir: Path, label: str = "ART") -> list[str]:
     """ART's reward-model errors and the teacher's work, from its metrics.jsonl."""
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     adapt_rows = [r for r in rows if r.get("e_holdout_loss") is not None]
@@ -95,7 +98,7 @@ def _art_lines(run_dir: Path) -> list[str]:
         return (float(np.mean(vals)), float(np.std(vals))) if vals else (float("nan"), 0.0)
 
     first = [r for r in rows if r["update"] == 1]
-    lines = ["", "### ART's reward models (mean ± sd over seeds)", "",
+    lines = ["", f"### {label}: reward models (mean ± sd over seeds)", "",
              "| quantity | value |", "|---|---|"]
     for key, what in (
         ("m_holdout_loss", "M on the source task: held-out MSE on D_T"),
@@ -146,8 +149,11 @@ def biased_steps(cfg: config_lib.RunConfig) -> int:
 
 
 def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: int = 500,
-           log=print) -> Path:
-    """Figures (fig3.png, fig4.png) and results.md for a finished compare directory."""
+           log=print, figure: str = "fig3", advice_figure: str = "fig4",
+           table: str = "results") -> Path:
+    """Figures (`FIGURE.png`: return; `ADVICE_FIGURE.png`: advice probability, where a
+    method advises) and `TABLE.md`/`.json` for the methods of a compare directory; several
+    reports (Fig. 3, Fig. 5, Fig. 12) can share one directory of runs."""
     from artjax import curves, plots
 
     reference, teacher_dir = teacher_return(base, "ideal", episodes)
@@ -155,20 +161,25 @@ def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: 
     refs = {"ideal teacher": reference, "source teacher (on target)": source_return}
     title = f"{base.env}: student return on the target task ({base.seeds} seeds)"
     min_steps = biased_steps(base)
-    plots.plot_returns(out, methods, out / "fig3.png", title, reference=refs, labels=LABELS,
-                       min_steps=min_steps)
-    advising = [m for m in methods if m not in ("no_advice", "random")]
+    plots.plot_returns(out, methods, out / f"{figure}.png", title, reference=refs,
+                       labels=LABELS, min_steps=min_steps)
+    advising = [m for m in methods if m in config_lib.ADVISING_METHODS]
+    figures = f"`{figure}.png` (return)"
     if advising:
-        plots.plot_advice(out, advising, out / "fig4.png", f"{base.env}: advice probability")
+        plots.plot_advice(out, advising, out / f"{advice_figure}.png",
+                          f"{base.env}: advice probability")
+        figures += f", `{advice_figure}.png` (advice probability)"
     extra = [
         "", f"Teachers evaluated on the student's task over {episodes} episodes: ideal "
         f"{reference:.3f} (`{teacher_dir}`), source {source_return:.3f} (`{source_dir}`).",
-        "Figures: `fig3.png` (return), `fig4.png` (advice probability).",
+        f"Figures: {figures}.",
     ]
-    if "art" in methods:
-        extra += _art_lines(out / "art")
+    for m in ("art", "art_joint"):
+        if m in methods:
+            extra += _art_lines(out / m, LABELS[m])
     extra += _timing_lines(out, methods)
     path = curves.write_results(out, methods, reference, "the ideal teacher's return",
-                                extra_markdown="\n".join(extra) + "\n", min_steps=min_steps)
-    log(f"wrote {path}, {out / 'fig3.png'}")
+                                extra_markdown="\n".join(extra) + "\n", min_steps=min_steps,
+                                name=table)
+    log(f"wrote {path}, {out / (figure + '.png')}")
     return path

@@ -13,7 +13,15 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art")
+METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art", "art_joint", "finetune",
+           "kickstarting", "distill_reward", "iaa")
+# Methods that use a teacher (the source-task teacher; `ideal`: one trained on the task).
+TEACHER_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "finetune", "kickstarting",
+                   "distill_reward", "iaa")
+# Methods that advise actions (decaying advice under `advice`), and those that fit the
+# reward models and adapt the teacher (under `reward_model` and `adapt`).
+ADVISING_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "iaa")
+ADAPTING_METHODS = ("art", "art_joint")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
 PRESET_ENVS = ("navigation", "usar", "usar10", "pacman")
 
@@ -149,6 +157,49 @@ class AdaptConfig:
 
 
 @dataclass(frozen=True)
+class KickstartConfig:
+    """Kickstarting (Schmitt et al. 2018): the student's loss adds `lambda_k(t)` times the
+    cross-entropy H(pi_T, pi_S) on the student's own states. Schmitt et al. tuned lambda_k
+    by population-based training; we replace that by a fixed schedule from `lambda_0` at
+    step 0: "linear" to 0 at `steps`, or "exponential", halving every `steps` (cut to 0 at
+    `advice.cutoff` as for the advising methods). `steps` 0 means `advice.cutoff`, so the
+    teacher's influence lasts as long as the advising methods' advice."""
+
+    lambda_0: float = 1.0
+    schedule: str = "linear"
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Distillation reward (Czarnecki et al. 2019): the student's reward becomes
+    r + gamma * Phi(s') - Phi(s) with the potential Phi = c * V_T, V_T the teacher's critic
+    (Phi of a terminal state 0; truncated episodes use Phi of their final observation).
+    The teacher's value scale belongs to the source reward, so c normalises it: c makes
+    the RMS of Phi over `samples` states the teacher visits in the student's environment
+    equal to `scale` (the order of one episode's target return: shaping neither drowns the
+    reward nor vanishes). Potential-based, so the optimal policies are unchanged."""
+
+    scale: float = 1.0
+    samples: int = 4096
+
+
+@dataclass(frozen=True)
+class IAAConfig:
+    """Introspective Action Advising (Campbell et al. 2023): decaying advice under
+    `advice`, given only in states where |V_tgt(s) - V_src(s)| <= `tau`: V_src is the
+    teacher's critic, V_tgt a copy of it fine-tuned (Adam, `lr`, `epochs` passes of the
+    student's minibatches) on the student's lambda-returns of each advising update, actor
+    frozen. Advised steps enter the student's PPO with the importance ratio pi_S / pi_T
+    (behaviour log-probability = the teacher's), clipped by PPO's clip. `tau` is in units
+    of the env's return (per-env defaults in the presets)."""
+
+    tau: float = 0.1
+    lr: float = 1e-3
+    epochs: int = 1
+
+
+@dataclass(frozen=True)
 class RunConfig:
     """One run: which env and task, how many seeds and steps, where its files go."""
 
@@ -165,6 +216,9 @@ class RunConfig:
     advice: AdviceConfig = field(default_factory=AdviceConfig)
     reward_model: RewardModelConfig = field(default_factory=RewardModelConfig)
     adapt: AdaptConfig = field(default_factory=AdaptConfig)
+    kickstart: KickstartConfig = field(default_factory=KickstartConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    iaa: IAAConfig = field(default_factory=IAAConfig)
     teacher: str = ""  # the source teacher's run directory; "" = the teacher store's
     ideal_teacher: str = ""  # the `ideal` method's teacher (trained on `task`); "" = the store's
     teacher_task: str = "source"  # the task of the (non-ideal) teacher
@@ -244,6 +298,10 @@ def preset(env: str) -> RunConfig:
         ),
         reward_model=RewardModelConfig(network="mlp", teacher_steps=20_000, buffer_size=40_000,
                                        scale_targets=True),
+        # Baselines in the units of Pacman's returns (hundreds to thousands; USAR's and
+        # navigation's are about 1, the defaults' scale).
+        distill=DistillConfig(scale=1000.0),
+        iaa=IAAConfig(tau=100.0),
     )
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")
@@ -284,6 +342,7 @@ def validate(cfg: RunConfig) -> RunConfig:
     advising.validate(cfg.advice)
     _validate_reward_model(cfg)
     _validate_adapt(cfg)
+    _validate_baselines(cfg)
     return cfg
 
 
@@ -337,7 +396,7 @@ def _validate_reward_model(cfg: RunConfig) -> None:
         )
     if any(h <= 0 for h in r.hidden):
         raise ConfigError(f"reward_model.hidden: layer sizes must be positive, got {r.hidden}")
-    if cfg.method == "art" and r.buffer_size < cfg.ppo.batch_size:
+    if cfg.method in ADAPTING_METHODS and r.buffer_size < cfg.ppo.batch_size:
         raise ConfigError(
             f"reward_model.buffer_size: {r.buffer_size} is smaller than one student batch "
             f"({cfg.ppo.batch_size}); raise it"
@@ -352,6 +411,26 @@ def _validate_adapt(cfg: RunConfig) -> None:
         if getattr(a, name) <= 0:
             raise ConfigError(f"adapt.{name}: must be positive, got {getattr(a, name)}")
     _validate_ppo(a.teacher_ppo, "adapt.teacher_ppo.")
+
+
+def _validate_baselines(cfg: RunConfig) -> None:
+    k, d, i = cfg.kickstart, cfg.distill, cfg.iaa
+    if k.schedule not in ("linear", "exponential"):
+        raise ConfigError(
+            f"kickstart.schedule: use 'linear' or 'exponential', got {k.schedule!r}"
+        )
+    if k.lambda_0 < 0 or k.steps < 0:
+        raise ConfigError("kickstart.lambda_0 and kickstart.steps must be >= 0")
+    if k.steps == 0 and cfg.advice.cutoff == 0 and cfg.method == "kickstarting":
+        raise ConfigError(
+            "kickstart.steps: 0 means advice.cutoff, which is 0; give kickstart.steps > 0"
+        )
+    if d.scale <= 0 or d.samples <= 0:
+        raise ConfigError("distill.scale and distill.samples must be positive")
+    if i.tau < 0:
+        raise ConfigError(f"iaa.tau: the value-gap threshold must be >= 0, got {i.tau}")
+    if i.lr <= 0 or i.epochs <= 0:
+        raise ConfigError("iaa.lr and iaa.epochs must be positive")
 
 
 # --- JSON ----------------------------------------------------------------------------------

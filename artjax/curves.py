@@ -391,17 +391,17 @@ def _json_safe(x: Any) -> Any:
 def write_results(
     compare_dir: str | Path, methods: list[str], reference: float | None,
     reference_label: str = "reference", extra_markdown: str = "",
-    smooth_episodes: int | None = 100, min_steps: int = 0,
+    smooth_episodes: int | None = 100, min_steps: int = 0, name: str = "results",
 ) -> Path:
-    """Write `results.md` (table + `extra_markdown`) and `results.json` (same numbers, NaN
-    as null) into `compare_dir`; returns the path of `results.md`."""
+    """Write `NAME.md` (table + `extra_markdown`) and `NAME.json` (same numbers, NaN
+    as null) into `compare_dir` (NAME default `results`); returns the path of the `.md`."""
     compare_dir = Path(compare_dir)
     summaries = summarise_compare(compare_dir, methods, reference, smooth_episodes, min_steps)
     table = _table(summaries, reference, reference_label, smooth_episodes, min_steps)
     md = "# Results\n\n" + table
     if extra_markdown:
         md += "\n" + extra_markdown.rstrip("\n") + "\n"
-    path = compare_dir / "results.md"
+    path = compare_dir / f"{name}.md"
     path.write_text(md)
     payload = {
         "ci": {"kind": "percentile bootstrap of the mean over seeds", "level": LEVEL,
@@ -415,5 +415,5 @@ def write_results(
             "threshold": threshold(reference)},
         "methods": summaries,
     }
-    (compare_dir / "results.json").write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
+    (compare_dir / f"{name}.json").write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
     return path

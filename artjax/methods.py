@@ -1,13 +1,25 @@
 """Teaching methods behind one small interface, so the run loop has no `if method == ...`.
 
-Each method has the hooks the student's update calls:
+Each method has the hooks the student's update calls (the defaults, `NoAdvice`'s, do
+nothing):
 
 - `init(key, env_params) -> method_state`: per-seed state (a pytree; `{}` when stateless).
+- `init_student(params) -> params`: the student's initial parameters (finetune: the teacher's).
 - `teacher_logits(method_state, obs, mask)`: the advising policy's masked logits (only
-  called by methods with `advises`).
-- `record(method_state, traj)`: keep the student's (s, a, r) (D_S) where the method needs it.
+  called by methods with `advises`); `advice_gate(method_state, obs)`: None, or a bool per
+  env where advice may be given (IAA); `log_prob` (None: `advice.log_prob`) overrides the
+  behaviour log-probability PPO stores for advised steps.
+- `student_reward_fn(method_state)`: None, or the rollout's reward transform for the
+  student (distillation reward); `extra_loss(method_state, env_steps)`: None, or a term
+  added to the student's PPO loss (kickstarting).
+- `record(method_state, traj, last_obs)`: use the student's batch: keep its (s, a, r) (D_S,
+  ART) or fit on it (IAA's V_tgt), on the updates `record_window` names ("adaptation": up to
+  the last adaptation; "advice": while advising).
 - `adapt(method_state, key, env_params) -> (method_state, metrics)`: the teacher's
   adaptation (only called on the updates of the static adaptation schedule).
+
+The transfer baselines (finetune, kickstarting, distill_reward, iaa) are in
+`artjax/baselines.py`; `art_joint` (appendix D) is `ARTJoint` below.
 
 `no_advice` (alias `random`): a randomly initialised student, no teacher. `non_adaptive`:
 decaying advice from the source-task teacher. `ideal`: the same from a teacher trained on the
@@ -48,15 +60,38 @@ class NoAdvice:
     advises = False
     adapts = False
     records = False
+    record_window = "adaptation"
+    log_prob: str | None = None
     metric_names: tuple[str, ...] = ()
 
     def init(self, key, env_params):
         return {}
 
+    def init_student(self, params):
+        return params
+
     def teacher_logits(self, mstate, obs, mask):  # pragma: no cover - never called
         raise NotImplementedError
 
-    def record(self, mstate, traj):
+    def advice_gate(self, mstate, obs):
+        return None
+
+    def student_reward_fn(self, mstate):
+        return None
+
+    def extra_loss(self, mstate, env_steps):
+        return None
+
+    def empty_extra_metrics(self):
+        """The extra loss's metrics on updates without it (e.g. after kickstarting ends)."""
+        return {}
+
+    def teaching_steps(self, config: RunConfig) -> int:
+        """Student steps during which the teacher acts on the updates (advice, an extra
+        loss): the updates starting before this many steps get the `advise` flag."""
+        return config.advice.cutoff if self.advises else 0
+
+    def record(self, mstate, traj, last_obs):
         return mstate
 
     def adapt(self, mstate, key, env_params):
@@ -103,6 +138,7 @@ class ARTState:
     buffer: reward_model.Buffer
     m_metrics: dict  # M's fit on D_T (constant after init)
     e_key: jax.Array  # E's fitting key: one held-out split for all of a seed's adaptations
+    d_t: Any = None  # D_T itself, kept only by art_joint (refits on D_T and D_S together)
 
 
 ADAPT_METRICS = (
@@ -117,10 +153,12 @@ class ART(FixedTeacher):
 
     adapts = True
     records = True
+    keeps_d_t = False
     metric_names = M_METRICS + ("teacher_env_steps",) + ADAPT_METRICS
 
-    def __init__(self, env, config: RunConfig, teacher: Teacher, source_params):
-        super().__init__("art", teacher)
+    def __init__(self, env, config: RunConfig, teacher: Teacher, source_params,
+                 name: str = "art"):
+        super().__init__(name, teacher)
         self.env = env
         self.config = config
         self.source_params = source_params
@@ -182,13 +220,13 @@ class ART(FixedTeacher):
             params=params, opt_state=self.teacher_optimizer.init(params), env_state=st,
             obs=obs, mask=mask, kl_coeff=jnp.float32(tc.kl_coeff), key=k_run,
             env_steps=jnp.int32(0), m_params=m_params, e_params=e_params, buffer=buffer,
-            e_key=k_efit,
+            e_key=k_efit, d_t=d_t if self.keeps_d_t else None,
             m_metrics={f"m_{k}": m_metrics[k] for k in
                        ("train_loss", "holdout_loss", "holdout_nonzero_loss",
                         "holdout_target_var")},
         )
 
-    def record(self, mstate: ARTState, traj: ppo.Transition) -> ARTState:
+    def record(self, mstate: ARTState, traj: ppo.Transition, last_obs=None) -> ARTState:
         samples = reward_model.Samples(
             obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
             reward=traj.reward.reshape(-1),
@@ -222,10 +260,15 @@ class ART(FixedTeacher):
         return fn
 
     def adapt(self, mstate: ARTState, key, env_params):
-        """Fit E on D_S to r - M(s, a) (eq. 3), then TTI teacher PPO iterations in the real
-        dynamics with the reward M + E (eq. 4)."""
+        """Fit the reward models on the student's data, then TTI teacher PPO iterations in
+        the real dynamics with the adapted reward (eq. 4)."""
+        mstate, fit_metrics = self.fit_reward(mstate)
+        mstate, ppo_metrics = self._teacher_ppo(mstate, env_params)
+        return mstate, {**fit_metrics, **ppo_metrics}
+
+    def fit_reward(self, mstate: ARTState):
+        """ART: fit E on D_S to r - M(s, a) (eq. 3); M stays the source model."""
         rm = self.config.reward_model
-        tc = self.teacher_cfg
         data = reward_model.buffer_samples(mstate.buffer)
         data = data._replace(reward=self._targets(data.reward))
         valid = reward_model.buffer_valid(mstate.buffer)
@@ -239,12 +282,21 @@ class ART(FixedTeacher):
             self.reward_net, mstate.e_params, data, valid, mstate.e_key, rm, targets=residual,
             rewards=data.reward,
         )
-        mstate = mstate.replace(e_params=e_params)
+        return mstate.replace(e_params=e_params), {
+            "e_train_loss": e_metrics["train_loss"],
+            "e_holdout_loss": e_metrics["holdout_loss"],
+            "e_holdout_nonzero_loss": e_metrics["holdout_nonzero_loss"],
+            "m_on_student_loss": m_on_student,
+        }
+
+    def _teacher_ppo(self, mstate: ARTState, env_params):
+        """TTI teacher PPO iterations in the real dynamics with the reward M + E."""
+        tc = self.teacher_cfg
         reward_fn = self.reward_fn(mstate)
 
         def iteration(ms: ARTState, _):
             k_roll, k_upd, k_next = jax.random.split(ms.key, 3)
-            ms, traj, m = ppo.iteration(
+            ms, traj, _, m = ppo.iteration(
                 self.env, env_params, self.teacher.network, self.teacher_optimizer, tc, ms,
                 ms.env_steps, k_roll, k_upd, reward_fn=reward_fn,
             )
@@ -263,10 +315,6 @@ class ART(FixedTeacher):
         )
         last = max(1, self.config.adapt.iterations // 10)  # the last 10% of the iterations
         metrics = {
-            "e_train_loss": e_metrics["train_loss"],
-            "e_holdout_loss": e_metrics["holdout_loss"],
-            "e_holdout_nonzero_loss": e_metrics["holdout_nonzero_loss"],
-            "m_on_student_loss": m_on_student,
             "teacher_model_return": model_ret[-last:].mean(),
             "teacher_target_return": jnp.nanmean(true_ret[-last:]),
             "teacher_kl": kl.mean(),
@@ -278,6 +326,45 @@ class ART(FixedTeacher):
 
     def state_metrics(self, mstate: ARTState):
         return {**mstate.m_metrics, "teacher_env_steps": mstate.env_steps}
+
+
+class ARTJoint(ART):
+    """ART with one reward model fitted on the teacher's and the student's data together
+    and no error model (paper appendix D): at each adaptation M is refitted (warm-started
+    from the current M) on D_T (source rewards) and D_S (target rewards) at once; E stays
+    exactly 0, so the teacher adapts to M alone. Metrics keep ART's names: `e_*` are the
+    joint fit's losses on the joint data, `m_on_student_loss` the refitted M on D_S."""
+
+    keeps_d_t = True
+
+    def __init__(self, env, config: RunConfig, teacher: Teacher, source_params):
+        super().__init__(env, config, teacher, source_params, name="art_joint")
+
+    def joint_samples(self, mstate: ARTState):
+        """D_T and D_S as one dataset: `(samples, valid)` (D_S's unfilled slots invalid)."""
+        d_s = reward_model.buffer_samples(mstate.buffer)
+        d_s = d_s._replace(reward=self._targets(d_s.reward))
+        data = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]),
+                            mstate.d_t, d_s)
+        valid = jnp.concatenate([
+            jnp.ones(mstate.d_t.reward.shape, bool), reward_model.buffer_valid(mstate.buffer)
+        ])
+        return data, valid
+
+    def fit_reward(self, mstate: ARTState):
+        rm = self.config.reward_model
+        data, valid = self.joint_samples(mstate)
+        m_params, m = reward_model.fit(self.reward_net, mstate.m_params, data, valid,
+                                       mstate.e_key, rm)
+        d_s = reward_model.buffer_samples(mstate.buffer)
+        w = reward_model.buffer_valid(mstate.buffer).astype(jnp.float32)
+        err = self._targets(d_s.reward) - self.reward_net.apply(m_params, d_s.obs, d_s.action)
+        return mstate.replace(m_params=m_params), {
+            "e_train_loss": m["train_loss"],
+            "e_holdout_loss": m["holdout_loss"],
+            "e_holdout_nonzero_loss": m["holdout_nonzero_loss"],
+            "m_on_student_loss": jnp.sum(w * err**2) / jnp.maximum(w.sum(), 1.0),
+        }
 
 
 def make_method(env, config: RunConfig, teacher: Teacher | None, source_params=None):
@@ -293,4 +380,10 @@ def make_method(env, config: RunConfig, teacher: Teacher | None, source_params=N
         return FixedTeacher(name, teacher)
     if name == "art":
         return ART(env, config, teacher, source_params)
+    if name == "art_joint":
+        return ARTJoint(env, config, teacher, source_params)
+    from artjax import baselines
+
+    if name in baselines.BASELINES:
+        return baselines.BASELINES[name](env, config, teacher)
     raise ValueError(f"unknown method {name!r}")

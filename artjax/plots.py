@@ -1,7 +1,7 @@
 """Figures in the paper's style from metric files alone: returns (Fig. 3) and advice (Fig. 4).
 
 Each method keeps one colour in every figure (ART red, non-adaptive blue, ideal green, no
-advice grey, random dark grey; other names get a palette colour fixed by their name).
+advice grey, random init dark grey; other names get a palette colour fixed by their name).
 """
 
 from __future__ import annotations
@@ -25,6 +25,11 @@ COLOURS = {
     "ideal": "#2ca02c",
     "no_advice": "#7f7f7f",
     "random": "#3b3b3b",
+    "art_joint": "#ff7f0e",
+    "finetune": "#9467bd",
+    "kickstarting": "#8c564b",
+    "distill_reward": "#e377c2",
+    "iaa": "#17becf",
 }
 PALETTE = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
 LABELS = {
@@ -32,7 +37,12 @@ LABELS = {
     "non_adaptive": "non-adaptive teacher",
     "ideal": "ideal teacher",
     "no_advice": "no advice",
-    "random": "random teacher",
+    "random": "random init (no advice)",
+    "art_joint": "ART, joint-data reward model",
+    "finetune": "finetune",
+    "kickstarting": "kickstarting",
+    "distill_reward": "distillation reward",
+    "iaa": "IAA",
 }
 FIGSIZE = (6.0, 4.0)
 DPI = 150

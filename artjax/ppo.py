@@ -5,7 +5,8 @@ Follows RLlib's PPO (what the authors ran): clipped surrogate, an adaptive KL pe
 value error clipped at `vf_clip`, advantages standardised over the batch, and an entropy
 bonus. Later methods plug in without copying PPO: `rollout` takes an `action_fn` (advice
 overrides the executed action) and a `reward_fn` (reward shaping); `ppo_update` takes an
-`extra_loss(params, minibatch) -> (loss, metrics)` (e.g. kickstarting's distillation term).
+`extra_loss(params, minibatch, logits) -> (loss, metrics)` (e.g. kickstarting's distillation
+term; `logits` are the learner's masked logits on the minibatch, already computed).
 """
 
 from __future__ import annotations
@@ -76,7 +77,9 @@ def rollout(
     `action_fn(key, obs, mask, logits, sampled, step) -> (action, log_prob, advised)` may
     replace the sampled action (advice; `step` is the index of the step in the rollout); by
     default the student's own sample and its log-probability.
-    `reward_fn(transition_reward, obs, action, next_obs, info) -> reward` may reshape it.
+    `reward_fn(transition_reward, obs, action, next_obs, info) -> reward` may reshape it
+    (`info` is the env's, with `terminated` and `truncated` added; `info["final_obs"]` is
+    the true next observation where `next_obs` is already a reset one).
     """
     num_envs = obs.shape[0]
 
@@ -98,6 +101,7 @@ def rollout(
         )(jax.random.split(k_env, num_envs), env_state, action, env_params)
         bootstrap = jnp.where(trunc, value_fn(info["final_obs"]), 0.0)
         if reward_fn is not None:
+            info = {**info, "terminated": term, "truncated": trunc}
             reward = reward_fn(reward, obs, action, next_obs, info)
         tr = Transition(
             obs=obs, mask=mask, action=action, log_prob=log_prob, logits=logits, value=value,
@@ -180,7 +184,7 @@ def ppo_loss(params, apply_fn, batch: Batch, cfg: PPOConfig, kl_coeff, entropy_c
         "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > cfg.clip),
     }
     if extra_loss is not None:
-        extra, extra_metrics = extra_loss(params, batch)
+        extra, extra_metrics = extra_loss(params, batch, logits)
         loss = loss + extra
         metrics.update(extra_metrics)
     metrics["total_loss"] = loss
@@ -238,12 +242,12 @@ def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: P
 
 def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_steps,
               k_roll, k_upd, action_fn: Callable | None = None,
-              reward_fn: Callable | None = None):
+              reward_fn: Callable | None = None, extra_loss: Callable | None = None):
     """One PPO iteration of a `learner` (a struct with `params`, `opt_state`, `env_state`,
     `obs`, `mask`, `kl_coeff` and `.replace`: the student's TrainState, the ART teacher's
     state): collect `cfg.rollout_length` steps, GAE, the update, RLlib's KL rule.
     `env_steps` (the learner's steps so far) reads the entropy schedule. Returns
-    `(learner, traj, metrics)`; metrics are `ppo_update`'s plus `entropy_coef`."""
+    `(learner, traj, last_obs, metrics)`; metrics are `ppo_update`'s plus `entropy_coef`."""
 
     def policy(obs, mask):
         return network.apply(learner.params, obs, mask)
@@ -259,13 +263,13 @@ def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_
     entropy_coef = piecewise(cfg.entropy_schedule, cfg.entropy_coef, env_steps)
     params, opt_state, m = ppo_update(
         learner.params, learner.opt_state, optimizer, network.apply, batch, k_upd, cfg,
-        learner.kl_coeff, entropy_coef,
+        learner.kl_coeff, entropy_coef, extra_loss,
     )
     learner = learner.replace(
         params=params, opt_state=opt_state, env_state=env_state, obs=obs, mask=mask,
         kl_coeff=adapt_kl_coeff(learner.kl_coeff, m["kl"], cfg),
     )
-    return learner, traj, {**m, "entropy_coef": entropy_coef}
+    return learner, traj, obs, {**m, "entropy_coef": entropy_coef}
 
 
 def adapt_kl_coeff(kl_coeff, kl, cfg: PPOConfig):

@@ -162,13 +162,16 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         # config.json names the teacher used
         field = "ideal_teacher" if cfg.method == "ideal" else "teacher"
         cfg = replace(cfg, **{field: teacher.run_dir})
+    env = envs.make(cfg.env)
+    env_params = env.task(cfg.task)
+    try:  # the method checks its teacher (e.g. finetune: the same network) before any file
+        trainer = make_train(env, cfg, teacher)
+    except config_lib.ConfigError as e:
+        raise RunError(f"method {cfg.method}: {e}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         config_lib.save(cfg, cfg_path)
 
-    env = envs.make(cfg.env)
-    env_params = env.task(cfg.task)
-    trainer = make_train(env, cfg, teacher)
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
     init = jax.jit(jax.vmap(lambda k: trainer.init(k, env_params)))
     # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a

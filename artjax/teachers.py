@@ -23,7 +23,7 @@ from artjax import config as config_lib
 from artjax.methods import Teacher
 
 TEACHER_SEED = 1000  # teachers' seeds, apart from the students' 0, 1, 2, ...
-ADVISING = ("non_adaptive", "ideal", "art")
+ADVISING = config_lib.TEACHER_METHODS  # the methods that load a teacher
 
 
 def store_root() -> Path:

@@ -40,8 +40,8 @@ ADVICE_METRICS = ("advice_prob", "advised_fraction")
 class UpdateFlags(NamedTuple):
     """What one student update does besides PPO (static: part of the compiled program)."""
 
-    advise: bool = False  # mix the teacher's actions in (before the advice cut-off)
-    record: bool = False  # keep the batch in the method's student buffer D_S
+    advise: bool = False  # the teacher acts: advice mixed in, or an extra loss (kickstarting)
+    record: bool = False  # the method uses the batch (ART: D_S; IAA: fits V_tgt)
     adapt: bool = False  # after the update, the teacher adapts
 
 
@@ -93,9 +93,12 @@ class Trainer:
         [(update - 1) B, update B)."""
         m, cfg = self.method, self.config
         b = cfg.ppo.batch_size
-        advise = m.advises and (update - 1) * b < cfg.advice.cutoff
+        advise = (update - 1) * b < m.teaching_steps(cfg)
         adapt_at = self.adaptation_updates()
-        record = m.records and bool(adapt_at) and update <= max(adapt_at)
+        if m.record_window == "advice":
+            record = m.records and advise
+        else:
+            record = m.records and bool(adapt_at) and update <= max(adapt_at)
         return UpdateFlags(advise=advise, record=record, adapt=update in adapt_at)
 
     def adaptation_updates(self) -> tuple[int, ...]:
@@ -140,7 +143,7 @@ class Trainer:
             jax.random.split(k_env, cfg.num_envs), env_params
         )
         mask = jax.vmap(self.env.action_mask, in_axes=(0, None))(env_state, env_params)
-        params = self.network.init(k_net, obs[:1], mask[:1])
+        params = self.method.init_student(self.network.init(k_net, obs[:1], mask[:1]))
         # The method's key is derived apart, so a no-advice student's stream is unchanged.
         method_state = self.method.init(jax.random.fold_in(key, 7), env_params)
         return TrainState(
@@ -166,22 +169,29 @@ class Trainer:
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         mstate = state.method_state
 
-        action_fn = None
-        if flags.advise:
+        action_fn = extra_loss = None
+        if flags.advise and method.advises:
             advice_cfg = self.config.advice
 
             def action_fn(k, obs, mask, logits, sampled, step):
                 p = advice_prob(advice_cfg, state.env_steps + step * cfg.num_envs)
                 t_logits = method.teacher_logits(mstate, obs, mask)
-                adv = mix_actions(k, p, logits, sampled, t_logits, advice_cfg)
+                adv = mix_actions(k, p, logits, sampled, t_logits, advice_cfg,
+                                  gate=method.advice_gate(mstate, obs),
+                                  log_prob=method.log_prob)
                 return adv.action, adv.log_prob, adv.advised
 
-        learner, traj, m = ppo.iteration(
+        if flags.advise:
+            extra_loss = method.extra_loss(mstate, state.env_steps)
+        learner, traj, last_obs, m = ppo.iteration(
             self.env, env_params, net, self.optimizer, cfg, state, state.env_steps, k_roll,
-            k_upd, action_fn=action_fn,
+            k_upd, action_fn=action_fn, reward_fn=method.student_reward_fn(mstate),
+            extra_loss=extra_loss,
         )
+        if extra_loss is None:
+            m = {**method.empty_extra_metrics(), **m}
         if flags.record:
-            mstate = method.record(mstate, traj)
+            mstate = method.record(mstate, traj, last_obs)
         if flags.adapt:
             k_adapt = jax.random.fold_in(key, 11)
             mstate, adapt_metrics = method.adapt(mstate, k_adapt, env_params)

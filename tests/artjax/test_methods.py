@@ -133,7 +133,7 @@ def test_compare_art_and_no_advice_with_report(teacher_dirs, tmp_path):
     for name in ("fig3.png", "fig4.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = (out / "results.md").read_text()
-    assert "| art |" in text and "| no_advice |" in text and "ART's reward models" in text
+    assert "| art |" in text and "| no_advice |" in text and "ART: reward models" in text
     logs = []
     compare.run_methods(base, ["art", "no_advice"], out, log=logs.append)
     assert all("finished earlier" in line for line in logs)
