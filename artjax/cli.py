@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
-PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12")
-PLANNED = ("fig6", "fig7", "fig8", "table_d")
+PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12", "table_d")
+PLANNED = ("fig6", "fig7", "fig8")
 # Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
@@ -90,6 +90,11 @@ def cmd_reproduce(args) -> int:
             print("[teachers] the authors' shipped policies in our environments")
             reference.run(out, episodes=scale["episodes"], log=lambda s: print(s, flush=True))
             print(f"[teachers] wrote {out / 'authors_teachers.md'}")
+        elif part == "table_d":
+            from artjax import table_d
+
+            path = table_d.run(out, log=lambda s: print(s, flush=True))
+            print(f"[table_d] wrote {path}")
         elif part in COMPARE_PARTS:
             from artjax import runner
 

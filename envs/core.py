@@ -80,6 +80,12 @@ class Environment:
         """Legal actions of `state` as a bool vector (all True where the env has no mask)."""
         return jnp.ones((self.num_actions,), dtype=bool)
 
+    def retask(self, state, params):
+        """`state` as the task of `params` would have it: the identity, except where an env
+        copies part of its task into the state at reset (navigation's goal), so that two
+        tasks' rewards can be compared on the same state."""
+        return state
+
     def render(self, state) -> jax.Array:
         raise NotImplementedError(f"{self.name} has no renderer")
 

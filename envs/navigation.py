@@ -96,6 +96,9 @@ class Navigation(Environment):
         stats = {"goal_reached": reached.astype(jnp.float32)}
         return self.observe(new_state), new_state, events, reached, truncated, stats
 
+    def retask(self, state, params):
+        return state.replace(goal_pos=jnp.asarray(params.goal_pos, dtype=jnp.int32))
+
     def reward(self, events, state, params):
         return fg.decayed_reward(
             events, params.reward_weights, state.time, params.max_steps, params.time_decay
