@@ -5,6 +5,7 @@
     artjax evaluate runs/nav --episodes 1000      # eval.json: statistics per seed, aggregated
     artjax reproduce --scale cpu --out results/   # every part of the paper that exists so far
     artjax envs                                   # the environments and their tasks
+    artjax plot results/usar --methods art,iaa --figure fig5   # redraw from metric files
     artjax teacher --env usar --task source       # train (or finish) a teacher in the store
     artjax compare --env usar --methods art,non_adaptive,ideal,no_advice --seeds 5 --out runs/usar
 
@@ -260,6 +261,52 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_plot(args) -> int:
+    """Redraw a figure from metric files alone (no training, no teacher evaluation)."""
+    import json
+
+    from artjax import compare, curves, plots
+    from artjax import config as C
+
+    where = Path(args.dir)
+    if (where / "metrics.jsonl").exists():  # one run: its return curve
+        cfg = C.load(where / "config.json")
+        path = plots.plot_returns(where.parent, [where.name], where / "return.png",
+                                  f"{cfg.env}/{cfg.task}: {cfg.method} ({cfg.seeds} seeds)",
+                                  labels={where.name: cfg.method})
+        print(f"wrote {path}")
+        return 0
+    found = sorted(p.name for p in where.iterdir() if (p / "metrics.jsonl").exists()) \
+        if where.is_dir() else []
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] or found
+    missing = [m for m in methods if m not in found]
+    if not found or missing:
+        raise SystemExit(f"artjax plot: {where} holds no run of "
+                         f"{', '.join(missing) or 'any method'} (runs there: "
+                         f"{', '.join(found) or 'none'})")
+    refs = {}
+    table = where / f"{args.table or args.figure}.json"
+    if not table.exists():
+        table = where / "results.json"
+    if table.exists():
+        ref = json.loads(table.read_text()).get("reference")
+        if ref:
+            refs[ref["label"]] = ref["value"]
+    cfg = C.load(where / methods[0] / "config.json")
+    min_steps = compare.biased_steps(cfg)
+    title = f"{cfg.env}: student return on the target task ({cfg.seeds} seeds)"
+    out = plots.plot_returns(where, methods, where / f"{args.figure}.png", title,
+                             reference=refs, labels=compare.LABELS, min_steps=min_steps)
+    print(f"wrote {out}")
+    advising = [m for m in methods if m in C.ADVISING_METHODS
+                and curves.has_metric(curves.read_rows(where / m), "advice_prob")]
+    if advising:
+        adv = plots.plot_advice(where, advising, where / f"{args.figure}_advice.png",
+                                f"{cfg.env}: advice probability")
+        print(f"wrote {adv}")
+    return 0
+
+
 def cmd_envs(args) -> int:
     import envs
 
@@ -293,6 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--config", help="a config.json to start from")
     _config_flags(cp, RunConfig)
     cp.set_defaults(func=cmd_compare)
+    pp = sub.add_parser("plot", help="redraw a figure from a run's or a compare's metric files")
+    pp.add_argument("dir", help="a run directory, or a compare directory of method runs")
+    pp.add_argument("--methods", default="", help="comma-separated (default: every run there)")
+    pp.add_argument("--figure", default="fig3", help="file name of the figure, without .png")
+    pp.add_argument("--table", default="",
+                    help="the table whose reference line to draw (default FIGURE.json, "
+                    "else results.json)")
+    pp.set_defaults(func=cmd_plot)
     hp = sub.add_parser("teacher", help="train (or finish) a teacher in the teacher store")
     hp.add_argument("--env", required=True)
     hp.add_argument("--task", default="source")

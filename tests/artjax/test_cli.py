@@ -44,3 +44,18 @@ def test_envs_lists_tasks(capsys):
     cli.main(["envs"])
     out = capsys.readouterr().out
     assert "usar10" in out and "rubble_0.0625" in out
+
+
+@pytest.mark.timeout(300)
+def test_plot_redraws_from_metric_files_alone(tmp_path):
+    from artjax import runner
+    from tests.artjax.helpers import tiny_config
+
+    runner.run(tiny_config(tmp_path / "cmp" / "no_advice"), progress=False)
+    runner.run(tiny_config(tmp_path / "cmp" / "random", method="random"), progress=False)
+    assert cli.main(["plot", str(tmp_path / "cmp"), "--figure", "fig5"]) == 0
+    assert (tmp_path / "cmp" / "fig5.png").read_bytes()[:4] == b"\x89PNG"
+    assert cli.main(["plot", str(tmp_path / "cmp" / "no_advice")]) == 0
+    assert (tmp_path / "cmp" / "no_advice" / "return.png").exists()
+    with pytest.raises(SystemExit, match="holds no run of art"):
+        cli.main(["plot", str(tmp_path / "cmp"), "--methods", "art"])
