@@ -311,7 +311,11 @@ def cmd_envs(args) -> int:
     import envs
 
     for name in envs.names():
-        env = envs.make(name)
+        try:
+            env = envs.make(name)
+        except ImportError as e:  # Skiing without ale-py: say how to get it
+            print(f"{name:>11}: not available ({e})")
+            continue
         print(f"{name:>11}: obs {env.observation_shape}, {env.num_actions} actions, "
               f"events {', '.join(env.event_names)}; tasks {', '.join(env.task_names())} "
               f"(default {env.default_task})")

@@ -18,6 +18,16 @@ _REGISTRY: dict[str, tuple[Callable[..., Environment], dict]] = {
 }
 
 
+def _skiing(**kwargs) -> Environment:
+    """ALE Skiing, imported on demand: `import envs` never needs ale-py."""
+    from envs.skiing import Skiing
+
+    return Skiing(**kwargs)
+
+
+_REGISTRY["skiing"] = (_skiing, {})
+
+
 def names() -> tuple[str, ...]:
     """Names accepted by `make`."""
     return tuple(_REGISTRY)

@@ -8,7 +8,8 @@ import envs
 
 def test_names_and_make():
     assert set(envs.names()) >= {"usar", "usar10", "navigation", "pacman"}
-    actions = {"usar": 7, "usar10": 7, "navigation": 7, "pacman": 4}  # MiniGrid's 7; N/S/E/W
+    # MiniGrid's 7; N/S/E/W; Skiing's NOOP/RIGHT/LEFT
+    actions = {"usar": 7, "usar10": 7, "navigation": 7, "pacman": 4, "skiing": 3}
     for name in envs.names():
         env = envs.make(name)
         assert env.name == name

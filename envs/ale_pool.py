@@ -1,0 +1,492 @@
+"""A host pool of ALE Skiing emulators, stepped from inside jitted JAX code.
+
+Why this shape
+--------------
+Skiing is the one env that is not pure JAX: its dynamics live in a C++ Atari emulator on
+the host. `pool_step` is a `jax.pure_callback` with `vmap_method="broadcast_all"`, so under
+`vmap` over seeds and envs the callback sees the whole (seeds, envs) batch at once: every
+emulator advances in ONE host call per agent step, inside the same `lax.scan` as the
+policy. ALE holds the GIL while it emulates, so threads would not run in parallel; the
+emulators live in worker processes (`envs/_ale_worker.py`, started without JAX), and a
+step's inputs and outputs travel through one shared-memory block (rows indexed by slot),
+the pipes carrying only a few bytes of command per worker and step.
+
+Handles and slots
+-----------------
+A pool is addressed by an int32 `handle` (a key of a module-level weak registry) and each
+emulator by a `slot` in `[0, max_emulators)`; slot `s` lives on worker `s % num_workers`.
+The env state carries `(handle, slot, seq)`.
+
+Slot allocation: `pool_allocate` is the reset callback. Under `vmap` it too is called once
+with the whole batch and hands out that many slots at once: never-used slots first (so a
+batch spreads evenly over the workers), then the least recently stepped ones. Each
+`reset` (of a training batch, of an evaluation batch) therefore gets its own emulators, and
+a pool bounded by `max_emulators` recycles the emulators of batches that are no longer
+stepped (old evaluation batches) instead of growing without end. The auto-reset inside
+`step` keeps the slot: it restarts the same emulator (see `envs/skiing.py`).
+
+Ordering and staleness
+----------------------
+`seq` counts the host steps of a slot; the host checks that the state's `seq` is the
+emulator's own before stepping and both advance by one. The callback's outputs (RAM, seq)
+feed the next step's inputs, so XLA can neither drop a step (its result is used) nor
+reorder two steps of one emulator (data dependence); a state that is stepped twice (a
+"branch", which a host emulator cannot do), a stale copy from before a checkpoint restore,
+or a state whose slot was recycled fails with an error naming the slot instead of silently
+mixing trajectories. Allocation bumps `seq`, so a recycled slot's old owner is stale too.
+
+Determinism
+-----------
+The emulators are deterministic (ALE's sticky actions off, frame skip 1): sticky actions
+and random frame skips are drawn in JAX from the step key and arrive as explicit per-frame
+actions, and every episode starts from the same saved course-start state. The same run key
+therefore gives the same trajectories, whichever slots or workers serve them.
+
+Checkpoints and faults
+----------------------
+`get_states` / `set_states` save and restore whole emulator states (ALE `cloneState`
+including its RNG, as bytes); `Skiing.host_state` / `Skiing.restore_host_state` wrap them
+for a checkpoint of the env state. A worker that raises, dies or does not answer within
+`timeout_s` turns into a Python error naming the env, the command and the host step (never
+a hang); the pool is then closed. `close()`, garbage collection of the pool, interpreter
+exit (weakref finalizer) and the parent's death (EOF on the command pipe) all end the
+workers.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import threading
+import time
+import weakref
+from multiprocessing import connection, shared_memory
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import _ale_worker as W
+
+RAM_SIZE = W.RAM_SIZE
+MAX_FRAMES = W.MAX_FRAMES
+ATARI_EXTRA_HINT = "pip install 'artjax[atari]'"  # the extra that ships ale-py and the ROM
+
+_POOLS: weakref.WeakValueDictionary[int, AlePool] = weakref.WeakValueDictionary()
+_HANDLES = itertools.count(1)
+
+
+class AlePoolError(RuntimeError):
+    """An emulator worker failed (raised, died or timed out); the pool is closed."""
+
+
+class StaleStateError(RuntimeError):
+    """A host-backed env state was stepped out of sequence (branched, stale or recycled)."""
+
+
+def require_ale(env_name: str = "skiing"):
+    """Import ale_py, or say which extra installs it (imported lazily: `import envs` never
+    needs it)."""
+    try:
+        import ale_py
+    except ImportError as e:  # also the `sys.modules['ale_py'] = None` of the tests
+        raise ModuleNotFoundError(
+            f"env {env_name!r} needs the Arcade Learning Environment (ale-py, which ships "
+            f"the Skiing ROM): {ATARI_EXTRA_HINT}"
+        ) from e
+    return ale_py
+
+
+def _shutdown(procs, conns, shm, grace_s: float = 2.0) -> None:
+    """End the workers and free the shared block (also the finalizer at exit)."""
+    for c in conns:
+        try:
+            c.send(("close",))
+        except (OSError, ValueError):
+            pass
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+    for c in conns:
+        c.close()
+    if shm is not None:
+        try:
+            shm.close()
+        except BufferError:  # numpy views still alive; the mapping goes with them
+            pass
+        try:
+            shm.unlink()
+        except FileNotFoundError:
+            pass
+
+
+class AlePool:
+    """Skiing emulators in `num_workers` processes, `max_emulators` slots at most.
+
+    Workers start on the first allocation, emulators on their slot's first allocation.
+    All methods are thread-safe (XLA may run independent callbacks on different threads).
+    """
+
+    def __init__(
+        self,
+        num_workers: int = 2,
+        max_emulators: int = 512,
+        timeout_s: float = 60.0,
+        name: str = "skiing",
+    ):
+        if int(num_workers) < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        if int(max_emulators) < 1:
+            raise ValueError(f"max_emulators must be >= 1, got {max_emulators}")
+        if not float(timeout_s) > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        require_ale(name)
+        self.name = name
+        self.num_workers = int(num_workers)
+        self.capacity = int(max_emulators)
+        self.timeout_s = float(timeout_s)
+        self.handle = next(_HANDLES)
+        self.host_calls = 0  # step callbacks served (one per agent step of a batch)
+        self.host_steps = 0  # emulator steps served (batch sizes summed)
+        self.allocate_calls = 0  # reset callbacks served (one per reset of a batch)
+        self._seq = np.zeros(self.capacity, np.int64)
+        self._last_used = np.full(self.capacity, -1, np.int64)
+        self._next_fresh = 0
+        self._lock = threading.RLock()
+        self._procs: list[subprocess.Popen] = []
+        self._conns: list[connection.Connection] = []
+        self._shm = None
+        self._v: dict[str, np.ndarray] | None = None
+        self._closed_because: str | None = None
+        self._finalizer = None
+        _POOLS[self.handle] = self
+
+    # --- life cycle --------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self._v is not None
+
+    @property
+    def closed(self) -> bool:
+        return self._closed_because is not None
+
+    @property
+    def worker_pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
+
+    def _start(self) -> None:
+        _, size = W.shm_layout(self.capacity)
+        self._shm = shared_memory.SharedMemory(create=True, size=size)
+        self._v = W.views(self._shm.buf, self.capacity)
+        self._v["frame_actions"][:] = -1
+        # Registered before any worker exists, over the lists the workers join, so that a
+        # failed start-up cleans up too.
+        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._conns, self._shm)
+        script = str(Path(W.__file__).resolve())
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        for i in range(self.num_workers):
+            down_r, down_w = os.pipe()  # parent -> worker
+            up_r, up_w = os.pipe()  # worker -> parent
+            args = [down_r, up_w, self._shm.name, self.capacity, i, self.num_workers]
+            proc = subprocess.Popen(
+                [sys.executable, script, *map(str, args)],
+                pass_fds=(down_r, up_w), close_fds=True, env=env,
+            )
+            os.close(down_r)
+            os.close(up_w)
+            self._procs.append(proc)
+            self._conns.append(connection.Connection(down_w, readable=False))
+            self._conns.append(connection.Connection(up_r, writable=False))
+        self._wait(range(self.num_workers), "worker start-up", start_timeout=True)
+
+    def close(self) -> None:
+        """End the workers and free the shared memory; later calls raise."""
+        with self._lock:
+            self._close("the pool was closed")
+
+    def _close(self, because: str) -> None:
+        if self._closed_because is None:
+            self._closed_because = because
+        if self._finalizer is not None:
+            self._v = None
+            self._finalizer()  # idempotent
+
+    def _check_open(self) -> None:
+        if self._closed_because is not None:
+            raise AlePoolError(
+                f"env {self.name!r}: emulator pool {self.handle} is closed "
+                f"({self._closed_because}); make a new env with envs.make({self.name!r})"
+            )
+        if not self.started:
+            self._start()
+
+    # --- worker protocol ---------------------------------------------------------------
+    def _send(self, worker: int, msg) -> None:
+        try:
+            self._conns[2 * worker].send(msg)
+        except OSError as e:
+            self._fail(worker, f"{msg[0]}", f"its command pipe is broken ({e})")
+
+    def _fail(self, worker: int, what: str, why: str):
+        proc = self._procs[worker]
+        if proc.poll() is None:
+            proc.kill()  # a failed (e.g. hung) worker gets no grace period at shutdown
+        text = (
+            f"env {self.name!r}: emulator worker {worker} (pid {proc.pid}) failed during "
+            f"{what}: {why}"
+        )
+        self._close(text)
+        raise AlePoolError(text)
+
+    def _wait(self, workers, what: str, start_timeout: bool = False) -> list:
+        """Collect one reply per worker; a death, an error or a timeout raises."""
+        replies: dict[int, object] = {}
+        pending = {self._conns[2 * w + 1]: w for w in workers}
+        timeout = max(self.timeout_s, 30.0) if start_timeout else self.timeout_s
+        deadline = time.monotonic() + timeout
+        while pending:
+            ready = connection.wait(list(pending), timeout=min(0.25, timeout))
+            for conn in ready:
+                w = pending.pop(conn)
+                try:
+                    status, payload = conn.recv()
+                except (EOFError, OSError):
+                    try:
+                        code = self._procs[w].wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        code = "unknown: it closed its pipe but still runs"
+                    self._fail(w, what, f"the worker exited (exit code {code})")
+                if status != "ok":
+                    self._fail(w, what, f"the emulator raised:\n{payload}")
+                replies[w] = payload
+            for conn, w in list(pending.items()):
+                code = self._procs[w].poll()
+                if code is not None and not conn.poll():
+                    self._fail(w, what, f"the worker exited (exit code {code})")
+            if pending and time.monotonic() > deadline:
+                w = next(iter(pending.values()))
+                self._fail(w, what, f"no reply within timeout_s={timeout:g} s")
+        return [replies[w] for w in workers]
+
+    def _command(self, slots: np.ndarray, msg_for, what: str) -> list:
+        """Send a command to the workers owning `slots`; `msg_for(worker, their_slots)`."""
+        owner = slots % self.num_workers
+        workers = [int(w) for w in np.unique(owner)]
+        for w in workers:
+            self._send(w, msg_for(w, slots[owner == w]))
+        return self._wait(workers, what)
+
+    # --- slots -------------------------------------------------------------------------
+    def allocate(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`n` emulators at the course start: `(slots, seq, ram)`, shapes (n,), (n,), (n, 128)."""
+        with self._lock:
+            self._check_open()
+            if n > self.capacity:
+                raise ValueError(
+                    f"env {self.name!r}: a reset of {n} envs needs {n} emulators but "
+                    f"max_emulators={self.capacity}; pass a larger max_emulators to "
+                    f"envs.make({self.name!r}, max_emulators=...)"
+                )
+            fresh = min(n, self.capacity - self._next_fresh)
+            slots = np.arange(self._next_fresh, self._next_fresh + fresh, dtype=np.int64)
+            self._next_fresh += fresh
+            if fresh < n:  # recycle the least recently stepped emulators
+                used = np.setdiff1d(np.arange(self._next_fresh), slots)
+                order = np.argsort(self._last_used[used], kind="stable")
+                slots = np.concatenate([slots, used[order[: n - fresh]]])
+            v = self._v
+            v["active"][slots] = 1
+            try:
+                self._command(slots, lambda w, s: ("allocate",), f"reset of {n} envs")
+            finally:
+                if self._v is not None:
+                    v["active"][slots] = 0
+            self.allocate_calls += 1
+            self._seq[slots] += 1  # a recycled slot's previous owner is now stale
+            self._last_used[slots] = self.host_calls
+            return slots, self._seq[slots].copy(), v["ram"][slots].copy()
+
+    def step(self, slots, seq, reset, frame_actions) -> tuple[np.ndarray, np.ndarray]:
+        """Advance emulators `slots` (n,) by their rows of `frame_actions` (n, F) (-1 ends a
+        row), restarting first those with `reset`. Returns `(ram (n, 128), reward (n,))`."""
+        with self._lock:
+            self._check_open()
+            slots = np.asarray(slots, np.int64).reshape(-1)
+            seq = np.asarray(seq, np.int64).reshape(-1)
+            frame_actions = np.asarray(frame_actions).reshape(slots.size, -1)
+            call = self.host_calls + 1
+            self._validate(slots, seq, call)
+            if frame_actions.shape[1] > MAX_FRAMES:
+                raise ValueError(f"at most {MAX_FRAMES} frames per step, got "
+                                 f"{frame_actions.shape[1]}")
+            v = self._v
+            f = frame_actions.shape[1]
+            v["frame_actions"][slots, :f] = frame_actions
+            v["reset"][slots] = np.asarray(reset, np.uint8).reshape(-1)
+            v["active"][slots] = 1
+            try:
+                self._command(slots, lambda w, s: ("step",), f"host step {call}")
+            finally:
+                if self._v is not None:
+                    v["active"][slots] = 0
+            self.host_calls = call
+            self.host_steps += slots.size
+            self._seq[slots] += 1
+            self._last_used[slots] = call
+            return v["ram"][slots].copy(), v["reward"][slots].copy()
+
+    def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int) -> None:
+        if slots.size and (slots.min() < 0 or slots.max() >= self._next_fresh):
+            bad = slots[(slots < 0) | (slots >= self._next_fresh)][0]
+            raise StaleStateError(
+                f"env {self.name!r}: host step {call}: emulator slot {bad} was never "
+                f"allocated by pool {self.handle} (an env state from another process? "
+                f"restore it with env.restore_host_state)"
+            )
+        if np.unique(slots).size != slots.size:
+            raise StaleStateError(
+                f"env {self.name!r}: host step {call}: one emulator slot appears twice in "
+                f"a batch (two env states share an emulator: was one reset state copied?)"
+            )
+        stale = self._seq[slots] != seq
+        if stale.any():
+            i = int(np.flatnonzero(stale)[0])
+            raise StaleStateError(
+                f"env {self.name!r}: host step {call}: the env state of emulator slot "
+                f"{int(slots[i])} is stale (state at step {int(seq[i])}, emulator at "
+                f"{int(self._seq[slots[i]])}). A host-backed state can be stepped once: "
+                f"it cannot branch, and its slot is recycled after max_emulators="
+                f"{self.capacity} newer resets"
+            )
+
+    def emulator_steps(self, slots) -> np.ndarray:
+        """Agent steps each emulator has actually emulated (counted in the workers)."""
+        with self._lock:
+            self._check_open()
+            return self._v["steps"][np.asarray(slots, np.int64)].copy()
+
+    # --- checkpoints -------------------------------------------------------------------
+    def get_states(self, slots) -> list[bytes]:
+        """Full emulator states (ALE cloneState with RNG) of `slots`, in order."""
+        with self._lock:
+            self._check_open()
+            slots = np.asarray(slots, np.int64).reshape(-1)
+            out = self._command(slots, lambda w, s: ("get", s.tolist()), "get_states")
+            owner = slots % self.num_workers
+            workers = [int(w) for w in np.unique(owner)]
+            per = {w: iter(out[i]) for i, w in enumerate(workers)}
+            return [next(per[int(o)]) for o in owner]
+
+    def set_states(self, blobs: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+        """Restore emulator states into freshly allocated slots: `(slots, seq)`."""
+        with self._lock:
+            slots, seq, _ = self.allocate(len(blobs))
+            owner = slots % self.num_workers
+
+            def msg(w, s):
+                return ("set", s.tolist(), [blobs[i] for i in np.flatnonzero(owner == w)])
+
+            self._command(slots, msg, "set_states")
+            return slots, seq
+
+    def inject_fault(self, slot: int, kind: str = "raise") -> None:
+        """Test hook: the emulator of `slot` fails on its next step (`raise`, `hang`, `exit`)."""
+        with self._lock:
+            self._check_open()
+            w = int(slot) % self.num_workers
+            self._send(w, ("fault", int(slot), kind))
+            self._wait([w], "inject_fault")
+
+    def __repr__(self) -> str:
+        state = "closed" if self.closed else ("running" if self.started else "not started")
+        return (f"AlePool(handle={self.handle}, workers={self.num_workers}, "
+                f"max_emulators={self.capacity}, {state})")
+
+
+def get_pool(handle: int) -> AlePool:
+    pool = _POOLS.get(int(handle))
+    if pool is None:
+        raise AlePoolError(
+            f"no live emulator pool with handle {int(handle)} (the env that owned it was "
+            f"garbage collected, or the state comes from another process: restore it with "
+            f"env.restore_host_state)"
+        )
+    return pool
+
+
+# --- the JAX side: two batched callbacks ----------------------------------------------------
+def _groups(handle: np.ndarray):
+    """(pool, index array) per distinct handle of a flattened batch."""
+    for h in np.unique(handle):
+        yield get_pool(int(h)), np.flatnonzero(handle == h)
+
+
+def _host_allocate(handle, key_data):
+    batch = np.shape(handle)
+    handle = np.asarray(handle).reshape(-1)
+    n = handle.size
+    slots = np.zeros(n, np.int32)
+    seq = np.zeros(n, np.int32)
+    ram = np.zeros((n, RAM_SIZE), np.uint8)
+    for pool, idx in _groups(handle):
+        s, q, r = pool.allocate(idx.size)
+        slots[idx], seq[idx], ram[idx] = s, q, r
+    return slots.reshape(batch), seq.reshape(batch), ram.reshape(batch + (RAM_SIZE,))
+
+
+def _host_step(handle, slot, seq, reset, frame_actions):
+    batch = np.shape(handle)
+    handle = np.asarray(handle).reshape(-1)
+    slot = np.asarray(slot).reshape(-1)
+    seq = np.asarray(seq).reshape(-1)
+    reset = np.asarray(reset).reshape(-1)
+    frames = np.asarray(frame_actions).reshape(handle.size, -1)
+    ram = np.zeros((handle.size, RAM_SIZE), np.uint8)
+    reward = np.zeros(handle.size, np.float32)
+    for pool, idx in _groups(handle):
+        ram[idx], reward[idx] = pool.step(slot[idx], seq[idx], reset[idx], frames[idx])
+    return ram.reshape(batch + (RAM_SIZE,)), reward.reshape(batch)
+
+
+def pool_allocate(handle: jax.Array, key: jax.Array):
+    """Reset callback: `(slot, seq, ram)` of a fresh emulator at the course start.
+
+    `key` only carries the batch shape (the emulators are deterministic); under `vmap` all
+    envs get their slots in one host call.
+    """
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    out = (
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((RAM_SIZE,), jnp.uint8),
+    )
+    return jax.pure_callback(
+        _host_allocate, out, jnp.asarray(handle, jnp.int32), key, vmap_method="broadcast_all"
+    )
+
+
+def pool_step(handle, slot, seq, reset, frame_actions):
+    """Step callback: `(ram (128,) uint8, native reward float32)` after `frame_actions`.
+
+    `frame_actions` (F,) int32 holds one minimal-action index per emulated frame, -1 for
+    no frame; `reset` restarts the emulator at the course start first.
+    """
+    out = (
+        jax.ShapeDtypeStruct((RAM_SIZE,), jnp.uint8),
+        jax.ShapeDtypeStruct((), jnp.float32),
+    )
+    return jax.pure_callback(
+        _host_step, out,
+        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
+        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.bool_),
+        jnp.asarray(frame_actions, jnp.int8),
+        vmap_method="broadcast_all",
+    )
