@@ -57,7 +57,8 @@ def max_pool_2x2(x: jax.Array) -> jax.Array:
 
 
 class Tower(nn.Module):
-    """Observation encoder + dense layers, ending in `out` linear units."""
+    """Dense layers (after convolutions for the CNN kinds) on encoded observations
+    (`encode_observation`), ending in `out` linear units."""
 
     cfg: NetworkConfig
     out: int
@@ -65,10 +66,9 @@ class Tower(nn.Module):
     obs_rank: int
 
     @nn.compact
-    def __call__(self, obs: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array) -> jax.Array:
         cfg = self.cfg
         act = nn.tanh if cfg.activation == "tanh" else nn.relu
-        x = encode_observation(obs, cfg, self.obs_rank)
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
@@ -139,14 +139,24 @@ class ActorCritic(nn.Module):
         self.critic = Tower(self.cfg, 1, 1.0, self.obs_rank)
 
     def __call__(self, obs: jax.Array, mask: jax.Array | None = None):
-        logits = self.actor(obs)
+        return self.from_features(self.features(obs), mask)
+
+    def features(self, obs: jax.Array) -> jax.Array:
+        """The encoded observation both towers read (no parameters). Computed once per
+        observation and shared: for the `objects` kind the encoding costs about as much as
+        the dense layers, and PPO's update reuses it over all its epochs."""
+        return encode_observation(obs, self.cfg, self.obs_rank)
+
+    def from_features(self, x: jax.Array, mask: jax.Array | None = None):
+        """`(logits, value)` from `features(obs)`."""
+        logits = self.actor(x)
         if mask is not None:
             logits = jnp.where(mask, logits, MASKED_LOGIT)
-        return logits, self.value(obs)
+        return logits, self.critic(x)[..., 0]
 
     def value(self, obs: jax.Array) -> jax.Array:
         """The critic alone (e.g. to bootstrap from a truncated episode's last observation)."""
-        return self.critic(obs)[..., 0]
+        return self.critic(self.features(obs))[..., 0]
 
 
 def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int) -> int:

@@ -148,7 +148,13 @@ def gae(
 
 
 class Batch(NamedTuple):
-    obs: jax.Array
+    """A flattened PPO batch. `inputs` is what the loss's `apply_fn` reads: the encoded
+    observations where the network's encoding is compact (computed once for all epochs,
+    `make_batch`'s `encode`), else the raw observations. `obs` (the raw observations) is
+    kept only when an extra loss needs them (e.g. the kickstarting teacher), else None."""
+
+    inputs: jax.Array
+    obs: jax.Array | None
     mask: jax.Array
     action: jax.Array
     log_prob: jax.Array
@@ -159,8 +165,9 @@ class Batch(NamedTuple):
 
 def ppo_loss(params, apply_fn, batch: Batch, cfg: PPOConfig, kl_coeff, entropy_coef,
              extra_loss: Callable | None = None):
-    """RLlib's PPO loss on a minibatch; returns `(loss, metrics)`."""
-    logits, value = apply_fn(params, batch.obs, batch.mask)
+    """RLlib's PPO loss on a minibatch; returns `(loss, metrics)`. `apply_fn(params,
+    batch.inputs, batch.mask) -> (logits, value)`."""
+    logits, value = apply_fn(params, batch.inputs, batch.mask)
     logp_all = jax.nn.log_softmax(logits)
     logp = jnp.take_along_axis(logp_all, batch.action[:, None], axis=1)[:, 0]
     ratio = jnp.exp(logp - batch.log_prob)
@@ -191,8 +198,10 @@ def ppo_loss(params, apply_fn, batch: Batch, cfg: PPOConfig, kl_coeff, entropy_c
     return loss, metrics
 
 
-def make_batch(traj: Transition, last_value: jax.Array, cfg: PPOConfig) -> Batch:
-    """Flatten a (T, N) rollout into a (T*N) batch with advantages and value targets."""
+def make_batch(traj: Transition, last_value: jax.Array, cfg: PPOConfig,
+               encode: Callable | None = None, keep_obs: bool = False) -> Batch:
+    """Flatten a (T, N) rollout into a (T*N) batch with advantages and value targets;
+    `inputs` = `encode(obs)` (None: the raw observations)."""
     adv, target = gae(
         traj.reward, traj.value, traj.terminated, traj.truncated, traj.bootstrap_value,
         last_value, cfg.gamma, cfg.gae_lambda,
@@ -203,8 +212,10 @@ def make_batch(traj: Transition, last_value: jax.Array, cfg: PPOConfig) -> Batch
     def flat(x):
         return x.reshape((-1, *x.shape[2:]))
 
+    obs = flat(traj.obs)
     return Batch(
-        obs=flat(traj.obs), mask=flat(traj.mask), action=flat(traj.action),
+        inputs=obs if encode is None else encode(obs), obs=obs if keep_obs else None,
+        mask=flat(traj.mask), action=flat(traj.action),
         log_prob=flat(traj.log_prob), logits=flat(traj.logits), advantage=flat(adv),
         target=flat(target),
     )
@@ -259,10 +270,20 @@ def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_
         env, env_params, policy, value_fn, learner.env_state, learner.obs, learner.mask,
         k_roll, cfg.rollout_length, action_fn=action_fn, reward_fn=reward_fn,
     )
-    batch = make_batch(traj, value_fn(obs), cfg)
+    if network.cfg.kind == "objects":
+        # A compact encoding: computed once here, read by every epoch's minibatches.
+        def encode(o):
+            return network.apply(learner.params, o, method=ActorCritic.features)
+
+        def loss_apply(p, x, m):
+            return network.apply(p, x, m, method=ActorCritic.from_features)
+    else:  # grid inputs as they are (a float or one-hot copy would be 4-28x larger)
+        encode, loss_apply = None, network.apply
+    batch = make_batch(traj, value_fn(obs), cfg, encode=encode,
+                       keep_obs=extra_loss is not None)
     entropy_coef = piecewise(cfg.entropy_schedule, cfg.entropy_coef, env_steps)
     params, opt_state, m = ppo_update(
-        learner.params, learner.opt_state, optimizer, network.apply, batch, k_upd, cfg,
+        learner.params, learner.opt_state, optimizer, loss_apply, batch, k_upd, cfg,
         learner.kl_coeff, entropy_coef, extra_loss,
     )
     learner = learner.replace(
