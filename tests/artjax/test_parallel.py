@@ -1,0 +1,84 @@
+"""Seeds sharded over 2 host devices give the single-device results, padded seeds dropped.
+
+JAX fixes its device count when its backend starts, so the sharded runs happen in a
+subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=2."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from artjax import parallel
+
+pytestmark = pytest.mark.timeout(600)
+ROOT = Path(__file__).resolve().parents[2]
+
+SCRIPT = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import envs
+from artjax import parallel
+from artjax.train import make_train
+from tests.artjax.helpers import tiny_config
+
+assert jax.device_count() == 2, jax.devices()
+cfg = tiny_config(seeds=3, chunk_updates=2)
+env = envs.make(cfg.env)
+trainer = make_train(env, cfg)
+keys = jnp.stack([jax.random.PRNGKey(s) for s in range(4)])  # 3 seeds + 1 pad
+out = {}
+for devices in (1, 2):
+    init = parallel.jit_over_seeds(jax.vmap(trainer.init), devices)
+    chunk = parallel.jit_over_seeds(jax.vmap(trainer.run_chunk), devices)
+    n = 3 if devices == 1 else parallel.padded_seeds(3, devices)
+    state = init(parallel.shard(keys[:n], devices))
+    if devices == 2:
+        assert len(state.params["params"]["actor"]["Dense_0"]["kernel"].sharding.device_set) == 2
+    rows = []
+    for _ in range(2):
+        state, m = chunk(state)
+        rows.append({k: np.asarray(parallel.trim(v, 3)).tolist() for k, v in m.items()})
+    leaf = np.asarray(parallel.trim(state.params, 3)["params"]["critic"]["Dense_0"]["kernel"])
+    out[devices] = {"metrics": rows, "param_sum": float(np.abs(leaf).sum()),
+                    "param": leaf.ravel()[:16].tolist()}
+print(json.dumps(out))
+"""
+
+
+def test_sharded_seeds_equal_the_single_device_run():
+    env = {**os.environ, "XLA_FLAGS": f"{parallel.FLAG}=2", "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
+                         env=env, cwd=ROOT, timeout=540)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    one, two = out["1"], out["2"]
+    # The real seeds' parameters, returns and episode counts are bit-identical. The loss
+    # diagnostics (means over a minibatch's samples, computed beside the gradients) may
+    # differ in the last bits: XLA vectorises those scalar reductions differently for 3
+    # seeds on one device than for 2 per device, without touching the gradients.
+    assert one["param"] == two["param"] and one["param_sum"] == two["param_sum"]
+    diagnostics = {"total_loss", "policy_loss", "vf_loss", "kl", "grad_norm"}
+    for a, b in zip(one["metrics"], two["metrics"], strict=True):
+        for k in a:
+            x, y = np.asarray(a[k], float), np.asarray(b[k], float)
+            if k in diagnostics:
+                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7, err_msg=k)
+            else:
+                np.testing.assert_array_equal(x, y, err_msg=k)
+
+
+def test_padding_and_trimming():
+    assert parallel.padded_seeds(5, 2) == 6 and parallel.padded_seeds(4, 2) == 4
+    tree = {"a": np.arange(3), "b": np.ones((3, 2))}
+    padded = parallel.pad(tree, 4)
+    assert padded["a"].tolist() == [0, 1, 2, 2] and padded["b"].shape == (4, 2)
+    assert parallel.trim(padded, 3)["a"].tolist() == [0, 1, 2]
+
+
+def test_more_devices_than_there_are_is_a_clear_error():
+    with pytest.raises(ValueError, match="devices: 64 asked for"):
+        parallel.check_devices(64)
