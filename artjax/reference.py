@@ -28,13 +28,27 @@ CHECKS = (
     ("navigation", "bidirection_tl", "source", "paper: 15 steps, 100%, 0.89"),
     ("navigation", "bidirection_tl", "target", "paper: 85 steps, 0.14"),
     ("navigation", "bidirection_br", "target", "100%, 0.86, 15.2 steps"),
+    ("pacman", "pacman_avoider", "target", "1712 +- 26 return, 72% food"),
+    ("pacman", "pacman_chaser", "target", "754 +- 20 return, 39% food"),
 )
-NOT_YET = ("pacman_chaser", "pacman_avoider")  # need envs.make("pacman")
 
 
 def run(out: Path, episodes: int = 200, seed: int = 0, log=print) -> list[dict]:
-    """Evaluate every check; write `authors_teachers.json` and `.md` under `out`."""
+    """Evaluate every check; write `authors_teachers.json` and `.md` under `out`. A table
+    already there for the same checks, episodes and seed is kept (a rerun skips it)."""
     out.mkdir(parents=True, exist_ok=True)
+    done = out / "authors_teachers.json"
+    wanted = [(e, p, t, episodes, seed) for e, p, t, _ in CHECKS]
+    if done.exists():
+        try:
+            old = json.loads(done.read_text())
+            have = [(r["env"], r["policy"], r["task"], r["episodes"], r.get("seed")) for r in old]
+        except (ValueError, KeyError, TypeError):
+            have = None
+        if have == wanted:
+            log(f"  finished earlier: {done}")
+            (out / "authors_teachers.md").write_text(to_markdown(old))
+            return old
     rows = []
     for env_name, policy, task, reference in CHECKS:
         t0 = time.perf_counter()
@@ -44,7 +58,7 @@ def run(out: Path, episodes: int = 200, seed: int = 0, log=print) -> list[dict]:
             episodes,
         )
         row = {"env": env_name, "policy": policy, "task": task, "episodes": episodes,
-               "reference": reference, **summarise(stats)}
+               "seed": seed, "reference": reference, **summarise(stats)}
         rows.append(row)
         log(f"  {env_name:>10} {policy:>28} on {task:<11} return {row['episode_return']:.3f}"
             f" +- {row['episode_return_se']:.3f}  ({time.perf_counter() - t0:.0f} s)")
@@ -58,15 +72,16 @@ def to_markdown(rows: list[dict]) -> str:
         "# The authors' shipped teachers in artjax's environments",
         "",
         "Stochastic policy (sampled), one episode per env copy, mean +- standard error.",
-        f"Pacman policies ({', '.join(NOT_YET)}): not available yet (no Pacman env).",
         "",
         "| env | policy | task | episodes | return | length | statistics | SPEC.md reference |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         extra = ", ".join(
-            f"{k} {100 * r[k]:.0f}%"
-            for k in ("victim_found", "rubble_removed", "goal_reached") if k in r
+            [f"{k} {100 * r[k]:.0f}%" for k in ("victim_found", "rubble_removed",
+                                               "goal_reached", "food_eaten_fraction", "won",
+                                               "died") if k in r]
+            + [f"ghosts_eaten {r['ghosts_eaten']:.2f}" for _ in [0] if "ghosts_eaten" in r]
         )
         lines.append(
             f"| {r['env']} | {r['policy']} | {r['task']} | {r['episodes']} | "
