@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
-PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12", "table_d")
-PLANNED = ("fig6", "fig7", "fig8")
+PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12", "table_d", "fig8")
+PLANNED = ("fig6", "fig7")
 # Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
@@ -82,11 +82,13 @@ def cmd_reproduce(args) -> int:
     out = Path(args.out)
     scale = SCALES[args.scale]
     t0 = time.perf_counter()
+    timings: dict[str, float] = {}
     print(f"artjax reproduce --scale {args.scale} -> {out}/")
     for part in only:
         if part not in PARTS:
             print(f"[{part}] not available yet: its issue has not landed")
             continue
+        t_part = time.perf_counter()
         if part == "teachers":
             print("[teachers] the authors' shipped policies in our environments")
             reference.run(out, episodes=scale["episodes"], log=lambda s: print(s, flush=True))
@@ -96,6 +98,12 @@ def cmd_reproduce(args) -> int:
 
             path = table_d.run(out, log=lambda s: print(s, flush=True))
             print(f"[table_d] wrote {path}")
+        elif part == "fig8":
+            from artjax import report
+
+            path = report.plot_fig8(out)
+            print(f"[fig8] wrote {path}" if path else
+                  "[fig8] needs the fig3 (or fig11) tables and table_d first")
         elif part in COMPARE_PARTS:
             from artjax import runner
 
@@ -105,9 +113,14 @@ def cmd_reproduce(args) -> int:
                                        (figure, advice_figure, table))
                 except runner.RunError as e:
                     raise SystemExit(f"artjax reproduce [{part}/{env}]: {e}") from None
+        timings[part] = time.perf_counter() - t_part
     missing = [p for p in PLANNED if p not in only]
     if missing and not args.only:
         print(f"not available yet: {', '.join(missing)}")
+    from artjax import report
+
+    path = report.write(out, args.scale, not_available=PLANNED, timings=timings)
+    print(f"wrote {path}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
 
@@ -252,12 +265,13 @@ def cmd_evaluate(args) -> int:
     if args.episodes <= 0:
         raise SystemExit("artjax evaluate: --episodes must be positive")
     try:
-        result = evaluate.evaluate_run(args.run_dir, args.episodes, seed=args.seed)
+        result = evaluate.evaluate_run(args.run_dir, args.episodes, seed=args.seed,
+                                       task=args.task or None)
     except runner.RunError as e:
         raise SystemExit(f"artjax evaluate: {e}") from None
     agg = result["aggregate"]
     print(", ".join(f"{k} {v:.3f}" for k, v in agg.items() if not k.endswith("_se")))
-    print(f"wrote {Path(args.run_dir) / 'eval.json'}")
+    print(f"wrote {result['file']}")
     return 0
 
 
@@ -362,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     vp.add_argument("run_dir")
     vp.add_argument("--episodes", type=int, default=1000)
     vp.add_argument("--seed", type=int, default=12345)
+    vp.add_argument("--task", default="",
+                    help="evaluate on this task (default: the run's own); writes eval_TASK.json")
     vp.set_defaults(func=cmd_evaluate)
     ep = sub.add_parser("envs", help="list environments and tasks")
     ep.set_defaults(func=cmd_envs)

@@ -180,6 +180,10 @@ def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: 
     extra += _timing_lines(out, methods)
     path = curves.write_results(out, methods, reference, "the ideal teacher's return",
                                 extra_markdown="\n".join(extra) + "\n", min_steps=min_steps,
-                                name=table)
+                                name=table, extra_json={
+                                    "env": base.env, "task": base.task, "seeds": base.seeds,
+                                    "total_steps": base.total_steps,
+                                    "teachers": {"ideal": reference,
+                                                 "source": source_return}})
     log(f"wrote {path}, {out / (figure + '.png')}")
     return path

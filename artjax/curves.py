@@ -392,6 +392,7 @@ def write_results(
     compare_dir: str | Path, methods: list[str], reference: float | None,
     reference_label: str = "reference", extra_markdown: str = "",
     smooth_episodes: int | None = 100, min_steps: int = 0, name: str = "results",
+    extra_json: dict | None = None,
 ) -> Path:
     """Write `NAME.md` (table + `extra_markdown`) and `NAME.json` (same numbers, NaN
     as null) into `compare_dir` (NAME default `results`); returns the path of the `.md`."""
@@ -414,6 +415,7 @@ def write_results(
             "label": reference_label, "value": float(reference),
             "threshold": threshold(reference)},
         "methods": summaries,
+        **(extra_json or {}),
     }
     (compare_dir / f"{name}.json").write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
     return path

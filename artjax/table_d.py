@@ -136,11 +136,13 @@ def write(rows: list[dict], out: Path) -> Path:
     return path
 
 
-def run(out: Path, env_names=("navigation", "usar", "usar10", "pacman"), log=print,
-        **kwargs) -> Path:
+ENVS = ("navigation", "usar", "usar10", "pacman")
+
+
+def run(out: Path, env_names=None, log=print, **kwargs) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name in env_names:
+    for name in env_names or ENVS:
         rows.append(measure(name, runs=out, **kwargs))
         log(f"[table_d] {name}: D {rows[-1]['D']:.4g}, D_norm {rows[-1]['D_norm']:.4g}")
     return write(rows, out)
