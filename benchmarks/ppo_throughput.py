@@ -42,12 +42,15 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
     return 2 * n**3 / best
 
 
-def one_jax(network: str, seeds: int, updates: int) -> dict:
+def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
+    """`seeds` seeds vmapped; with `devices` > 1 the seed axis is split over that many
+    (host) devices, padded to a multiple of them; steps/s counts the real seeds only."""
     import jax
     import jax.numpy as jnp
 
     import envs
     from artjax import config as C
+    from artjax import parallel
     from artjax.networks import count_flops
     from artjax.train import make_train
 
@@ -56,9 +59,10 @@ def one_jax(network: str, seeds: int, updates: int) -> dict:
     cfg = C.validate(replace(cfg, seeds=seeds, chunk_updates=1, ppo=replace(cfg.ppo, network=net)))
     env = envs.make("usar")
     trainer = make_train(env, cfg)
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(seeds)])
-    state = jax.jit(jax.vmap(trainer.init))(keys)
-    chunk = jax.jit(jax.vmap(trainer.run_chunk))
+    total = parallel.padded_seeds(seeds, devices)
+    keys = parallel.shard(jnp.stack([jax.random.PRNGKey(s) for s in range(total)]), devices)
+    state = parallel.jit_over_seeds(jax.vmap(trainer.init), devices)(keys)
+    chunk = parallel.jit_over_seeds(jax.vmap(trainer.run_chunk), devices)
     t0 = time.perf_counter()
     state, m = chunk(state)
     jax.block_until_ready(m)
@@ -71,7 +75,8 @@ def one_jax(network: str, seeds: int, updates: int) -> dict:
         times.append(time.perf_counter() - t0)
     times.sort()
     per_update = times[len(times) // 2]
-    return {"impl": "jax", "network": network, "seeds": seeds,
+    return {"impl": "jax" if devices == 1 else f"jax, {devices} devices", "network": network,
+            "seeds": seeds, "devices": devices, "padded_seeds": total,
             "steps_per_s": seeds * cfg.ppo.batch_size / per_update,
             "first_update_s": first, "update_s": times,
             "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
@@ -96,7 +101,7 @@ def one_torch(network: str, updates: int) -> dict:
 
 def measure(args) -> dict:
     if args.one == "jax":
-        row = one_jax(args.network, args.seeds, args.updates)
+        row = one_jax(args.network, args.seeds, args.updates, args.devices)
     elif args.one == "torch":
         row = one_torch(args.network, args.updates)
     else:
@@ -113,26 +118,37 @@ def main(argv=None):
     ap.add_argument("--one", choices=("jax", "torch", "matmul"), help=argparse.SUPPRESS)
     ap.add_argument("--network", default="objects", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--devices", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         print(json.dumps(measure(args)))
         return
 
-    def sub(*extra):
-        cmd = [sys.executable, __file__, *extra]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    def sub(*extra, devices=1):
+        import os
+
+        from artjax import parallel
+
+        env = dict(os.environ)
+        if devices > 1:  # host devices exist only if XLA hears of them before it starts
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {parallel.FLAG}={devices}".strip()
+        cmd = [sys.executable, __file__, *extra, "--devices", str(devices)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env).stdout
         return json.loads(out.strip().splitlines()[-1])
 
     peak = sub("--one", "matmul")["flops_per_s"]
     print(f"float32 matmul peak: {peak / 1e9:.1f} GFLOP/s")
     rows = []
     for network in args.regimes.split(","):
-        plan = [("torch", 1), ("jax", 1)] + ([("jax", 5)] if network == "objects" else [])
+        # (impl, seeds, devices): the 5-seed runs once on one device, once split over 2
+        # host devices (this machine's 2 cores; 5 seeds padded to 6).
+        plan = [("torch", 1, 1), ("jax", 1, 1)]
+        plan += [("jax", 5, 1), ("jax", 5, 2)] if network == "objects" else [("jax", 2, 2)]
         updates = args.updates if network == "objects" else 1
         base = None
-        for impl, seeds in plan:
+        for impl, seeds, devices in plan:
             row = sub("--one", impl, "--network", network, "--seeds", str(seeds),
-                      "--updates", str(updates))
+                      "--updates", str(updates), devices=devices)
             flops = row["flops_forward"] * row["flops_per_step_factor"] * row["steps_per_s"]
             row["achieved_flops_per_s"] = flops
             row["fraction_of_matmul_peak"] = flops / peak
