@@ -3,6 +3,7 @@
     artjax train --env navigation --task target --seeds 5 --total-steps 300000 --out runs/nav
     artjax train --resume runs/nav                # continue a stopped run
     artjax evaluate runs/nav --episodes 1000      # eval.json: statistics per seed, aggregated
+    artjax evaluate runs/ski --task target        # on another task: eval_target.json
     artjax reproduce --scale cpu --out results/   # every part of the paper that exists so far
     artjax envs                                   # the environments and their tasks
     artjax plot results/usar --methods art,iaa --figure fig5   # redraw from metric files

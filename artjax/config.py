@@ -23,7 +23,7 @@ TEACHER_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "finetune", "kic
 ADVISING_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "iaa")
 ADAPTING_METHODS = ("art", "art_joint")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
-PRESET_ENVS = ("navigation", "usar", "usar10", "pacman")
+PRESET_ENVS = ("navigation", "usar", "usar10", "pacman", "skiing")
 
 
 class ConfigError(ValueError):
@@ -302,6 +302,36 @@ def preset(env: str) -> RunConfig:
         # navigation's are about 1, the defaults' scale).
         distill=DistillConfig(scale=1000.0),
         iaa=IAAConfig(tau=100.0),
+    )
+    # Skiing (SPEC.md; paper Table 2 and the code): lr 1e-3, lambda 1.0, minibatch 256,
+    # 4 epochs, entropy 0.01, an MLP on the 9 RAM features. Batch 4192 = 8 envs x 524 steps,
+    # minibatch 262 (16 per epoch): the authors' 4196 (= 4 x 1049) has no divisor near 256,
+    # and the nearest batch that does keeps their single adaptation: with ILTF 5000 the
+    # trigger fires every 2 updates (t = 8384 k), and k = 12 gives t = 100,608 inside
+    # (TTST, TTST + window) = (100k, 105k), as their 4196 gives 100,704; 4096 (8192 k)
+    # would skip the window and never adapt. 8 envs: the authors' 2 workers x 4 envs.
+    # Advice as the code: p = 1 through the 100k burn-in, then IFTP 1.0 x ADR^(t - BI)
+    # until 2M. Teacher PPO in adaptation: lr 5e-4, clip 0.1, entropy 0.005, TTI 500
+    # (500 x 4192 = 2.1M teacher steps per adaptation, the table's "about 2.1M").
+    ski_ppo = PPOConfig(
+        lr=1e-3, gae_lambda=1.0, entropy_coef=0.01, num_envs=8, rollout_length=524,
+        minibatch_size=262, num_epochs=4, network=NetworkConfig(kind="mlp", hidden=(64, 64)),
+    )
+    presets["skiing"] = RunConfig(
+        env="skiing", total_steps=3_000_000, ppo=ski_ppo,
+        advice=AdviceConfig(initial_rate=1.0, burn_in=100_000, iftp=1.0, decay="adr",
+                            adr=0.999999, cutoff=2_000_000),
+        adapt=AdaptConfig(
+            start=100_000, window=5_000, every=5_000, iterations=500,
+            teacher_ppo=replace(ski_ppo, lr=5e-4, clip=0.1, entropy_coef=0.005),
+        ),
+        # Rewards of 10,000 (source) and 100,000 (target) per gate: fit in units of the
+        # targets' RMS. D_S keeps every student sample up to the adaptation (100,608).
+        reward_model=RewardModelConfig(network="mlp", teacher_steps=41_920,
+                                       buffer_size=131_072, scale_targets=True),
+        # Baselines in the units of Skiing's target returns (100,000 per gate, 8 gates).
+        distill=DistillConfig(scale=100_000.0),
+        iaa=IAAConfig(tau=10_000.0),
     )
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")

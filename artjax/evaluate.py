@@ -30,6 +30,14 @@ def evaluate_policy(
     """
     steps = int(params.max_steps) if max_steps is None else int(max_steps)
     names = ("episode_return", "episode_length", *env.stat_names)
+    limit = max_parallel_episodes(env)
+    if limit is not None and num_episodes > limit:
+        # Batches of equal size (one compile), the surplus of the last dropped.
+        batches = -(-num_episodes // limit)
+        size = -(-num_episodes // batches)
+        parts = [evaluate_policy(env, params, policy, jax.random.fold_in(key, i), size,
+                                 max_steps) for i in range(batches)]
+        return {k: np.concatenate([p[k] for p in parts])[:num_episodes] for k in parts[0]}
 
     def play(key):
         k_reset, k_run = jax.random.split(key)
@@ -62,6 +70,16 @@ def evaluate_policy(
     return out
 
 
+def max_parallel_episodes(env) -> int | None:
+    """Episodes to play at once in `env`, or None for no bound. An env with a host pool of
+    emulators (Skiing) has `max_emulators` of them, each reset takes fresh ones and a full
+    pool recycles the least recently stepped: evaluate in batches of at most half of it,
+    so an evaluation never needs more than the pool holds, nor takes emulators from a
+    training batch that shares the pool."""
+    capacity = getattr(getattr(env, "pool", None), "capacity", None)
+    return max(1, int(capacity) // 2) if capacity else None
+
+
 def summarise(stats: dict[str, np.ndarray]) -> dict[str, float]:
     """Mean and standard error of each statistic."""
     out = {}
@@ -72,15 +90,21 @@ def summarise(stats: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
-def evaluate_run(run_dir, episodes: int, seed: int = 12345) -> dict:
-    """Evaluate each seed's final policy of a run (sampled actions); write `eval.json`."""
+def evaluate_run(run_dir, episodes: int, seed: int = 12345, task: str | None = None) -> dict:
+    """Evaluate each seed's final policy of a run (sampled actions) on its task, or on
+    `task` (e.g. a source-trained agent on the target task); write `eval.json` (another
+    task: `eval_TASK.json`)."""
     import json
     from pathlib import Path
 
-    from artjax.runner import load_run
+    from artjax.runner import RunError, load_run
 
     cfg, trainer, env, state = load_run(run_dir)
-    params_env = env.task(cfg.task)
+    task = task or cfg.task
+    if task not in env.task_names():
+        raise RunError(f"--task: unknown task {task!r} for env {cfg.env!r}; known tasks: "
+                       f"{', '.join(env.task_names())}")
+    params_env = env.task(task)
     per_seed = {}
     for i in range(cfg.seeds):
         net_params = jax.tree.map(lambda x, i=i: x[i], state.params)
@@ -97,7 +121,9 @@ def evaluate_run(run_dir, episodes: int, seed: int = 12345) -> dict:
     for k, v in means.items():
         aggregate[k] = float(np.mean(v))
         aggregate[k + "_se"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
-    result = {"env": cfg.env, "task": cfg.task, "episodes": episodes, "per_seed": per_seed,
-              "aggregate": aggregate}
-    Path(run_dir, "eval.json").write_text(json.dumps(result, indent=1))
+    result = {"env": cfg.env, "task": task, "trained_on": cfg.task, "episodes": episodes,
+              "per_seed": per_seed, "aggregate": aggregate}
+    name = "eval.json" if task == cfg.task else f"eval_{task}.json"
+    result["file"] = str(Path(run_dir, name))
+    Path(result["file"]).write_text(json.dumps(result, indent=1))
     return result

@@ -7,6 +7,13 @@ when complete, and `checkpoints/LATEST` is replaced atomically after that, so a 
 mid-save keeps the previous good checkpoint. Resuming restores the state and drops metric
 rows past it, so a resumed run ends with the same parameters and metrics as one that was
 never stopped (the chunks are the same pure function of the state).
+
+An env with host state (Skiing's emulators, `artjax.host_state`) adds one file per
+checkpoint, `checkpoints/chunk_NNNNNN.host.npz`: the emulators behind every env state in
+the train state (the student's and any a method keeps, e.g. ART's teacher envs), captured
+right after each chunk and written (temporary file, rename) before `LATEST` moves, so
+`LATEST` never names a checkpoint without its emulators. Resuming loads them into fresh
+emulators, and the run continues exactly as if it had never stopped.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from artjax import config as config_lib
+from artjax import host_state as host_lib
 from artjax.train import make_train
 
 
@@ -59,20 +67,52 @@ class Checkpoints:
         path = self.dir / pointer.read_text().strip()
         return path if path.exists() else None
 
-    def save(self, state, chunk: int) -> Path:
+    @staticmethod
+    def host_path(path: Path) -> Path:
+        """The host-state file of checkpoint `path` (envs with host state only)."""
+        return path.with_name(path.name + ".host.npz")
+
+    def save(self, state, chunk: int, host: dict | None = None) -> Path:
+        """Save `state` (and `host`, the host state captured with it) as chunk `chunk`."""
         self.dir.mkdir(parents=True, exist_ok=True)
         path = self.dir / f"chunk_{chunk:06d}"
         if path.exists():
             shutil.rmtree(path)
         self._ckpt.save(path, state)
         self._ckpt.wait_until_finished()
+        if host is not None:
+            host_lib.save(self.host_path(path), host)
         tmp = self.dir / "LATEST.tmp"
         tmp.write_text(path.name)
         os.replace(tmp, self.dir / "LATEST")
         old = sorted(p for p in self.dir.glob("chunk_*") if p.is_dir() and p != path)
         for p in old[: max(0, len(old) - (self.keep - 1))]:
             shutil.rmtree(p, ignore_errors=True)
+        for f in self.dir.glob("chunk_*.host.npz*"):  # host files whose checkpoint is gone
+            if not (self.dir / f.name.split(".")[0]).is_dir():
+                f.unlink(missing_ok=True)
         return path
+
+    def restore_host(self, host: host_lib.HostState, state, path: Path | None = None):
+        """`state` (restored from checkpoint `path`, default the latest) with its env
+        states pointed at fresh emulators loaded from the checkpoint's host-state file."""
+        path = path or self.latest()
+        file = self.host_path(path)
+        if not file.exists():
+            raise RunError(
+                f"checkpoint {path} has no host-state file {file.name}: the env keeps its "
+                "emulators on the host and cannot resume without them. Delete the checkpoint "
+                "to fall back to an older one, or start a new run."
+            )
+        try:
+            return host.restore(state, host_lib.load(file))
+        except (host_lib.HostStateError, ValueError, KeyError, OSError) as e:
+            raise RunError(
+                f"host state {file} could not be restored ({type(e).__name__}: "
+                f"{str(e).splitlines()[0][:200]}); it is corrupt or was written by a "
+                "different config. Delete the checkpoint to fall back to an older one, or "
+                "start a new run."
+            ) from None
 
     def restore(self, abstract_state, path: Path | None = None):
         path = path or self.latest()
@@ -190,16 +230,26 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     keys = seed_keys(cfg)
     if resume:
         abstract = jax.eval_shape(init, keys)
+        host = host_lib.HostState.of(env, abstract)
         state = ckpts.restore(abstract)
+        if host is not None:
+            state = ckpts.restore_host(host, state)
         start_chunk = int(np.asarray(state.update)[0]) // cfg.chunk_updates
         _truncate_metrics(metrics_path, int(np.asarray(state.update)[0]))
         log(f"resuming {run_dir} at update {int(np.asarray(state.update)[0])} "
-            f"(chunk {start_chunk}/{trainer.num_chunks})")
+            f"(chunk {start_chunk}/{trainer.num_chunks})"
+            + (", emulators restored from the checkpoint" if host is not None else ""))
     else:
         t0 = time.perf_counter()
         state = jax.block_until_ready(init(keys))
         timing.add("init", time.perf_counter() - t0)
+        host = host_lib.HostState.of(env, state)
         start_chunk = 0
+    # The host state that goes with `state`, captured after every chunk (the emulators run
+    # ahead of `state` while the next chunk is in flight, e.g. when Ctrl-C stops it).
+    # `current` pairs them in one variable, so a Ctrl-C between two assignments can never
+    # save a state with another chunk's emulators.
+    current = (state, host.capture(state) if host is not None else None)
 
     steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
     bar = Progress(trainer.total_updates * cfg.ppo.batch_size) if progress else None
@@ -214,6 +264,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 metrics = jax.device_get(metrics)
                 timing.add_chunk(plan, time.perf_counter() - t0)
                 _check_finite(metrics, seeds, chunk * cfg.chunk_updates)
+                current = (new_state, host.capture(new_state) if host is not None else None)
                 state = new_state
                 for row in _rows(metrics, seeds, chunk * cfg.chunk_updates,
                                  trainer.metric_names):
@@ -221,7 +272,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 mf.flush()
                 done = chunk + 1
                 if done % cfg.checkpoint_every == 0 or done == trainer.num_chunks:
-                    ckpts.save(state, done)
+                    ckpts.save(current[0], done, current[1])
                     last_saved = done
                     timing.write()
                 if bar:
@@ -230,10 +281,11 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                     bar.show(done * steps_per_chunk, done_at_start, ret,
                              final=done == trainer.num_chunks)
     except KeyboardInterrupt:
-        # `state` is the last completed chunk's state (a chunk in flight is discarded).
+        # The last completed chunk's state (a chunk in flight is discarded).
+        state, host_snapshot = current
         chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
         if chunks_done > last_saved:
-            ckpts.save(state, chunks_done)
+            ckpts.save(state, chunks_done, host_snapshot)
         timing.write()
         log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
             f"--resume {run_dir}")
@@ -292,8 +344,12 @@ def _truncate_metrics(path: Path, updates: int) -> None:
     os.replace(tmp, path)
 
 
-def load_run(run_dir: str | Path):
-    """`(cfg, trainer, env, state)` of a finished or stopped run (its latest checkpoint)."""
+def load_run(run_dir: str | Path, host_state: bool = False):
+    """`(cfg, trainer, env, state)` of a finished or stopped run (its latest checkpoint).
+
+    For an env with host state (Skiing) the state's env states point at no live emulator
+    unless `host_state=True` loads the checkpoint's emulators (not needed for the policy
+    alone: evaluation and teachers start their own episodes)."""
     import envs
 
     run_dir = Path(run_dir)
@@ -309,5 +365,10 @@ def load_run(run_dir: str | Path):
                if cfg.method in teachers.ADVISING else None)
     trainer = make_train(env, cfg, teacher)
     init = jax.vmap(lambda k: trainer.init(k, env_params))
-    state = Checkpoints(run_dir).restore(jax.eval_shape(init, seed_keys(cfg)))
+    abstract = jax.eval_shape(init, seed_keys(cfg))
+    ckpts = Checkpoints(run_dir)
+    state = ckpts.restore(abstract)
+    host = host_lib.HostState.of(env, abstract) if host_state else None
+    if host is not None:
+        state = ckpts.restore_host(host, state)
     return cfg, trainer, env, state

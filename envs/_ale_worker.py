@@ -165,8 +165,13 @@ class Worker:
 
 
 def main(fd_in: int, fd_out: int, shm_name: str, capacity: int, index: int, workers: int):
+    import signal
     from multiprocessing.connection import Connection
 
+    # Ctrl-C in a terminal reaches the whole process group: the trainer handles it (it
+    # saves a checkpoint, which reads these emulators), and a worker ends when its pipe
+    # closes, so it ignores SIGINT rather than die under the trainer mid-step.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cin = Connection(fd_in, writable=False)
     cout = Connection(fd_out, readable=False)
     try:

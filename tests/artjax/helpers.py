@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 from artjax import config as C
+from artjax import runner
 
 
 def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
@@ -12,3 +13,17 @@ def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
                   network=C.NetworkConfig(kind="objects", hidden=(16,)))
     cfg = replace(base, seeds=2, total_steps=8 * 16 * 8, chunk_updates=2, out=str(out), ppo=ppo)
     return C.validate(replace(cfg, **run))
+
+
+def crash_after(monkeypatch, chunks, exc):
+    """Make the runner raise `exc` after its `chunks`-th chunk (as a crash or Ctrl-C)."""
+    calls = {"n": 0}
+    real = runner.Progress.show
+
+    def show(self, *a, **k):
+        real(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] == chunks:
+            raise exc
+
+    monkeypatch.setattr(runner.Progress, "show", show)

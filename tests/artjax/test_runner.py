@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from artjax import runner
-from tests.artjax.helpers import tiny_config
+from tests.artjax.helpers import crash_after, tiny_config
 
 
 def _rows(run_dir):
@@ -36,25 +36,12 @@ def test_run_writes_its_files(uninterrupted):
     assert [r["seed"] for r in rows[:2]] == [0, 1] and rows[-1]["update"] == 8
 
 
-def _crash_after(monkeypatch, chunks, exc):
-    calls = {"n": 0}
-    real = runner.Progress.show
-
-    def show(self, *a, **k):
-        real(self, *a, **k)
-        calls["n"] += 1
-        if calls["n"] == chunks:
-            raise exc
-
-    monkeypatch.setattr(runner.Progress, "show", show)
-
-
 def test_crash_then_resume_equals_uninterrupted(tmp_path, monkeypatch, uninterrupted):
     full_state, full_dir = uninterrupted
     out = tmp_path / "run"
     cfg = tiny_config(out, checkpoint_every=2)
     # A hard crash after chunk 3: the last checkpoint is chunk 2, metrics hold chunk 3 too.
-    _crash_after(monkeypatch, 3, RuntimeError("killed"))
+    crash_after(monkeypatch, 3, RuntimeError("killed"))
     with pytest.raises(RuntimeError, match="killed"):
         runner.run(cfg)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"
@@ -69,7 +56,7 @@ def test_ctrl_c_saves_and_resumes(tmp_path, monkeypatch, uninterrupted):
     full_state, full_dir = uninterrupted
     out = tmp_path / "run"
     cfg = tiny_config(out, checkpoint_every=10)
-    _crash_after(monkeypatch, 1, KeyboardInterrupt())
+    crash_after(monkeypatch, 1, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
         runner.run(cfg, log=lambda *a: None)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"

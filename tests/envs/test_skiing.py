@@ -414,6 +414,21 @@ def test_the_process_ending_leaves_no_worker_processes(ending):
 
 
 @pytest.mark.timeout(60)
+def test_workers_ignore_ctrl_c_so_the_trainer_can_checkpoint():
+    # A terminal's Ctrl-C reaches the workers too; the trainer, not they, handles it.
+    import signal
+
+    env = envs.make("skiing", num_workers=1)
+    slots, seq, _ = env.pool.allocate(1)
+    os.kill(env.pool.worker_pids[0], signal.SIGINT)
+    time.sleep(0.5)
+    ram, _ = env.pool.step(slots, seq, np.zeros(1, bool), np.zeros((1, 4), np.int8))
+    assert ram.shape == (1, 128)
+    assert len(env.pool.get_states(slots)) == 1
+    env.close()
+
+
+@pytest.mark.timeout(60)
 @pytest.mark.parametrize(
     "fault, message",
     [
