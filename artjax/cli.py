@@ -31,10 +31,18 @@ PLANNED = ("fig6", "fig7")
 SCALES = {
     "cpu": {"episodes": 200, "seeds": 5, "navigation_steps": 300_000,
             "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
-            "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000},
+            "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
+            "skiing_steps": 300_000, "skiing_teacher_steps": 500_000,
+            # Skiing's schedule (100k burn-in, advice to 2M, TTI 500) scaled to 300k steps:
+            # p = 1 for 30k steps, ADR 0.999991 to p ~ 0.14 at a 250k cut-off (the paper's
+            # p at 2M), one adaptation after 33.5k steps with TTI 25.
+            "overrides": {"skiing": {"advice.burn_in": 30_000, "advice.adr": 0.999991,
+                                     "advice.cutoff": 250_000, "adapt.start": 30_000,
+                                     "adapt.iterations": 25}}},
     "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
               "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000,
-              "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000},
+              "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000,
+              "skiing_steps": 3_000_000, "skiing_teacher_steps": 3_000_000},
 }
 FOUR = ("art", "non_adaptive", "ideal", "no_advice")
 BASELINES = ("art", "iaa", "kickstarting", "distill_reward", "finetune", "random")
@@ -43,14 +51,16 @@ JOINT = ("art", "art_joint", "non_adaptive")
 # runs share `OUT/ENV/METHOD/` (a method in several figures trains once); the figures and
 # tables are written next to them, `OUT/ENV/FIGURE.png` and `OUT/ENV/TABLE.md`. Fig. 3/4:
 # the four methods; Fig. 5: the transfer baselines; Fig. 11: navigation (left: the four
-# methods, right: the baselines); Fig. 12: the joint-data reward model. Skiing joins when
-# its env lands.
+# methods, right: the baselines); Fig. 12: the joint-data reward model. Skiing (host
+# emulators, about 2k steps/s here) is in Fig. 3 only so far: its Fig. 5 and 12 would add
+# about an hour at the cpu scale.
 COMPARE_PARTS = {
     "fig11": (("navigation", FOUR, "fig11", "fig11_advice", "fig11"),
               ("navigation", BASELINES, "fig11_baselines", "fig11_baselines_advice",
                "fig11_baselines")),
     "fig3": (("usar", FOUR, "fig3", "fig4", "fig3"),
-             ("pacman", FOUR, "fig3", "fig4", "fig3")),
+             ("pacman", FOUR, "fig3", "fig4", "fig3"),
+             ("skiing", FOUR, "fig3", "fig4", "fig3")),
     "fig5": (("usar", BASELINES, "fig5", "fig5_advice", "fig5"),
              ("pacman", BASELINES, "fig5", "fig5_advice", "fig5")),
     "fig12": (("usar", JOINT, "fig12", "fig12_advice", "fig12"),
@@ -140,6 +150,8 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
     where = out / env
     base = replace(base, seeds=scale["seeds"], total_steps=steps, chunk_updates=5,
                    teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(where))
+    if env in scale.get("overrides", {}):
+        base = C.override(base, scale["overrides"][env])
     print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x {steps:,} steps")
     compare.run_methods(C.validate(base), methods, where,
                         log=lambda s: print(f"[{part}/{env}] {s}", flush=True))

@@ -122,7 +122,9 @@ def write(rows: list[dict], out: Path) -> Path:
         if "models_error" in r:
             lines.append(f"\n{r['env']}: the ART run's models could not be read "
                          f"({r['models_error']}).")
-    lines.append("\nSkiing's row joins when its env lands (paper: D 66.67, D_norm 0.000741).")
+    lines.append("\nSkiing: not measured. Trying every action from one visited state needs "
+                 "the emulator to branch, which the host pool does not do (a state steps "
+                 "once); paper: D 66.67, D_norm 0.000741.")
     path = out / "table_d.md"
     path.write_text("\n".join(lines) + "\n")
 
