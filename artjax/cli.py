@@ -397,7 +397,32 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _devices_asked(argv: list[str]) -> int:
+    """`--devices N` (or a resumed run's `devices`), read before JAX starts: on the CPU the
+    host devices must be requested before its backend exists."""
+    import json
+
+    for i, a in enumerate(argv):
+        try:
+            if a == "--devices" and i + 1 < len(argv):
+                return int(argv[i + 1])
+            if a.startswith("--devices="):
+                return int(a.split("=", 1)[1])
+            if a == "--resume" and i + 1 < len(argv):
+                return int(json.loads((Path(argv[i + 1]) / "config.json").read_text())
+                           .get("devices", 1))
+        except (ValueError, OSError):
+            return 1  # the parser or the run reports the bad value
+    return 1
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    devices = _devices_asked(argv)
+    if devices > 1:
+        from artjax import parallel
+
+        parallel.configure_host_devices(devices)
     args = build_parser().parse_args(argv)
     return args.func(args)
 

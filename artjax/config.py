@@ -223,6 +223,7 @@ class RunConfig:
     ideal_teacher: str = ""  # the `ideal` method's teacher (trained on `task`); "" = the store's
     teacher_task: str = "source"  # the task of the (non-ideal) teacher
     teacher_steps: int = 0  # steps to train a missing teacher; 0 = the env preset's total_steps
+    devices: int = 1  # seeds split over this many devices (on the CPU: host devices)
 
     @property
     def num_updates(self) -> int:
@@ -352,7 +353,7 @@ def validate(cfg: RunConfig) -> RunConfig:
         )
     if cfg.method not in METHODS:
         raise ConfigError(f"method: unknown method {cfg.method!r}; known: {', '.join(METHODS)}")
-    for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every"):
+    for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
     p = cfg.ppo

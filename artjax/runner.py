@@ -33,6 +33,7 @@ import numpy as np
 
 from artjax import config as config_lib
 from artjax import host_state as host_lib
+from artjax import parallel
 from artjax.train import make_train
 
 
@@ -45,8 +46,11 @@ class NonFiniteLoss(RunError):
 
 
 def seed_keys(cfg: config_lib.RunConfig) -> jax.Array:
-    """One raw PRNG key per seed: seed `cfg.seed + i` for i in range(cfg.seeds)."""
-    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(cfg.seeds)])
+    """One raw PRNG key per seed: seed `cfg.seed + i` for i in range(cfg.seeds), then the
+    padding seeds that make the count a multiple of `cfg.devices` (computed, never
+    reported; `artjax.parallel`)."""
+    n = parallel.padded_seeds(cfg.seeds, cfg.devices)
+    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(n)])
 
 
 class Checkpoints:
@@ -213,7 +217,14 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         config_lib.save(cfg, cfg_path)
 
     seeds = [cfg.seed + i for i in range(cfg.seeds)]
-    init = jax.jit(jax.vmap(lambda k: trainer.init(k, env_params)))
+    devices = cfg.devices
+    try:
+        parallel.check_devices(devices)
+    except ValueError as e:
+        raise RunError(str(e)) from None
+    if devices > 1 and hasattr(env, "host_state"):
+        raise RunError(f"devices: {cfg.env} steps host emulators; run it on one device")
+    init = parallel.jit_over_seeds(jax.vmap(lambda k: trainer.init(k, env_params)), devices)
     # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a
     # few: advising, adapting, after the cut-off). No buffer donation: on Ctrl-C the last
     # completed state must still be there to save.
@@ -221,17 +232,18 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
 
     def chunk_fn(state, plan):
         if plan not in compiled:
-            compiled[plan] = jax.jit(jax.vmap(lambda s: trainer.run_chunk(s, env_params, plan)))
+            compiled[plan] = parallel.jit_over_seeds(
+                jax.vmap(lambda s: trainer.run_chunk(s, env_params, plan)), devices)
         return compiled[plan](state)
 
     ckpts = Checkpoints(run_dir)
     timing = Timing(run_dir / "timing.json", resume)
 
-    keys = seed_keys(cfg)
+    keys = parallel.shard(seed_keys(cfg), devices)
     if resume:
         abstract = jax.eval_shape(init, keys)
         host = host_lib.HostState.of(env, abstract)
-        state = ckpts.restore(abstract)
+        state = parallel.shard(ckpts.restore(abstract), devices)
         if host is not None:
             state = ckpts.restore_host(host, state)
         start_chunk = int(np.asarray(state.update)[0]) // cfg.chunk_updates
@@ -261,7 +273,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 plan = trainer.chunk_plan(chunk)
                 t0 = time.perf_counter()
                 new_state, metrics = chunk_fn(state, plan)
-                metrics = jax.device_get(metrics)
+                metrics = parallel.trim(jax.device_get(metrics), cfg.seeds)
                 timing.add_chunk(plan, time.perf_counter() - t0)
                 _check_finite(metrics, seeds, chunk * cfg.chunk_updates)
                 current = (new_state, host.capture(new_state) if host is not None else None)

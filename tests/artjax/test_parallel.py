@@ -61,7 +61,8 @@ def test_sharded_seeds_equal_the_single_device_run():
     # differ in the last bits: XLA vectorises those scalar reductions differently for 3
     # seeds on one device than for 2 per device, without touching the gradients.
     assert one["param"] == two["param"] and one["param_sum"] == two["param_sum"]
-    diagnostics = {"total_loss", "policy_loss", "vf_loss", "kl", "grad_norm"}
+    diagnostics = {"total_loss", "policy_loss", "vf_loss", "kl", "grad_norm", "entropy",
+                   "clip_fraction"}
     for a, b in zip(one["metrics"], two["metrics"], strict=True):
         for k in a:
             x, y = np.asarray(a[k], float), np.asarray(b[k], float)
@@ -82,3 +83,30 @@ def test_padding_and_trimming():
 def test_more_devices_than_there_are_is_a_clear_error():
     with pytest.raises(ValueError, match="devices: 64 asked for"):
         parallel.check_devices(64)
+
+
+@pytest.mark.slow
+def test_train_on_two_devices_writes_the_single_device_metrics(tmp_path):
+    """`artjax train --devices 2`: 3 seeds (padded to 4) over 2 host devices report the
+    same seeds' returns and episode counts as one device (the loss diagnostics to the
+    last bits, as above)."""
+    common = ["train", "--env", "navigation", "--seeds", "3", "--total-steps", "2048",
+              "--chunk-updates", "2", "--ppo.num-envs", "8", "--ppo.rollout-length", "32",
+              "--ppo.minibatch-size", "64"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("XLA_FLAGS", None)
+    for devices in (1, 2):
+        res = subprocess.run([sys.executable, "-m", "artjax", *common, "--devices",
+                              str(devices), "--out", str(tmp_path / f"d{devices}")],
+                             capture_output=True, text=True, env=env, cwd=ROOT, timeout=400)
+        assert res.returncode == 0, res.stderr[-3000:]
+
+    def rows(d):
+        return [json.loads(line) for line in open(tmp_path / d / "metrics.jsonl")]
+
+    one, two = rows("d1"), rows("d2")
+    assert len(one) == len(two) == 3 * 8  # the padding seed is never reported
+    for a, b in zip(one, two, strict=True):
+        assert (a["seed"], a["update"], a["episodes"], a["return_mean"]) == (
+            b["seed"], b["update"], b["episodes"], b["return_mean"])
+        assert a["entropy"] == pytest.approx(b["entropy"], rel=1e-5)  # a diagnostic mean
