@@ -140,10 +140,13 @@ def main(argv=None):
     print(f"float32 matmul peak: {peak / 1e9:.1f} GFLOP/s")
     rows = []
     for network in args.regimes.split(","):
-        # (impl, seeds, devices): the 5-seed runs once on one device, once split over 2
-        # host devices (this machine's 2 cores; 5 seeds padded to 6).
+        # (impl, seeds, devices): the 5 seeds vmapped on one device, split over 2 host
+        # devices (this machine's 2 cores; padded to 6), and one seed per host device
+        # (XLA runs the 5 device programs on its threads: small per-seed matmuls instead
+        # of batched ones, which XLA:CPU runs no faster per element).
         plan = [("torch", 1, 1), ("jax", 1, 1)]
-        plan += [("jax", 5, 1), ("jax", 5, 2)] if network == "objects" else [("jax", 2, 2)]
+        plan += ([("jax", 5, 1), ("jax", 5, 2), ("jax", 5, 5)] if network == "objects"
+                 else [("jax", 2, 2)])
         updates = args.updates if network == "objects" else 1
         base = None
         for impl, seeds, devices in plan:
