@@ -141,6 +141,13 @@ class ActorCritic(nn.Module):
     def __call__(self, obs: jax.Array, mask: jax.Array | None = None):
         return self.from_features(self.features(obs), mask)
 
+    @property
+    def compact_features(self) -> bool:
+        """Whether `features` is smaller than the observation (the `objects` encoding), so
+        a batch is better stored encoded than raw (a float or one-hot copy of a grid would
+        be 4-28x larger)."""
+        return self.cfg.kind == "objects"
+
     def features(self, obs: jax.Array) -> jax.Array:
         """The encoded observation both towers read (no parameters). Computed once per
         observation and shared: for the `objects` kind the encoding costs about as much as

@@ -273,14 +273,14 @@ def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_
         env, env_params, policy, value_fn, learner.env_state, learner.obs, learner.mask,
         k_roll, cfg.rollout_length, action_fn=action_fn, reward_fn=reward_fn,
     )
-    if network.cfg.kind == "objects":
-        # A compact encoding: computed once here, read by every epoch's minibatches.
+    if network.compact_features:
+        # Encoded once here, read by every epoch's minibatches.
         def encode(o):
             return network.apply(learner.params, o, method=ActorCritic.features)
 
         def loss_apply(p, x, m):
             return network.apply(p, x, m, method=ActorCritic.from_features)
-    else:  # grid inputs as they are (a float or one-hot copy would be 4-28x larger)
+    else:  # grid inputs as they are
         encode, loss_apply = None, network.apply
     batch = make_batch(traj, value_fn(obs), cfg, encode=encode,
                        keep_obs=extra_loss is not None)

@@ -45,6 +45,11 @@ def _load(path: Path):
         return None
 
 
+def _four_methods(out: Path, env: str):
+    """The env's four-method table (navigation's is Fig. 11 left, the others' Fig. 3)."""
+    return _load(out / env / ("fig11.json" if env == "navigation" else "fig3.json"))
+
+
 def _auc(table: dict, method: str):
     s = table.get("methods", {}).get(method)
     return None if s is None else s["auc"]
@@ -69,8 +74,7 @@ def _overlap(a, b) -> bool:
 def claims(out: Path) -> list[tuple[str, str, str, str]]:
     """`(claim, ours, verdict, rule)` rows."""
     rows = []
-    fig3 = {e: _load(out / e / ("fig11.json" if e == "navigation" else "fig3.json"))
-            for e in ENVS}
+    fig3 = {e: _four_methods(out, e) for e in ENVS}
     fig5 = {e: _load(out / e / ("fig11_baselines.json" if e == "navigation" else "fig5.json"))
             for e in ENVS}
     fig12 = {e: _load(out / e / "fig12.json") for e in ENVS}
@@ -186,7 +190,7 @@ def fig8_points(out: Path) -> list[tuple[str, float, float]]:
     table = {r["env"]: r for r in (_load(out / "table_d.json") or [])}
     points = []
     for env in ENVS:
-        t = _load(out / env / ("fig11.json" if env == "navigation" else "fig3.json"))
+        t = _four_methods(out, env)
         if t is None or env not in table or "teachers" not in t or "art" not in t["methods"]:
             continue
         ideal, source = t["teachers"]["ideal"], t["teachers"]["source"]
@@ -253,8 +257,7 @@ def write(out: Path, scale: str = "cpu", not_available=(), timings: dict | None 
                     per_env[env] = t
         if label.startswith("the transfer"):  # no_advice lives in the four-method table
             for env, t in list(per_env.items()):
-                four = _load(out / env / ("fig11.json" if env == "navigation" else
-                                          "fig3.json"))
+                four = _four_methods(out, env)
                 if four and "no_advice" in four["methods"]:
                     t = {**t, "methods": {**t["methods"],
                                           "no_advice": four["methods"]["no_advice"]}}
