@@ -21,11 +21,13 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 # Parts of `reproduce` that exist so far, in order; the others are listed as not yet available.
-PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12", "table_d", "fig8")
-PLANNED = ("fig6", "fig7")
+PARTS = ("teachers", "fig11", "fig3", "fig5", "fig12", "fig6", "table_d", "fig8")
+PLANNED = ()
+ALIASES = {"fig7": "fig6", "fig4": "fig3"}  # parts drawn by another part's runs
 # Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
@@ -33,16 +35,25 @@ SCALES = {
             "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
             "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
             "skiing_steps": 300_000, "skiing_teacher_steps": 500_000,
+            "usar10_steps": 500_000, "usar10_teacher_steps": 3_000_000,
+            "sweep_episodes": 1000,
             # Skiing's schedule (100k burn-in, advice to 2M, TTI 500) scaled to 300k steps:
             # p = 1 for 30k steps, ADR 0.999991 to p ~ 0.14 at a 250k cut-off (the paper's
             # p at 2M), one adaptation after 33.5k steps with TTI 25.
+            # USAR 10 rubble's (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from
+            # 100k) scaled to 500k steps and 20 members: advice to 0 at 400k, one
+            # adaptation (at 106k) of TTI 40.
             "overrides": {"skiing": {"advice.burn_in": 30_000, "advice.adr": 0.999991,
                                      "advice.cutoff": 250_000, "adapt.start": 30_000,
-                                     "adapt.iterations": 25}}},
+                                     "adapt.iterations": 25},
+                          "usar10": {"advice.ads": 1.25e-6, "advice.cutoff": 400_000,
+                                     "adapt.window": 10_000, "adapt.iterations": 40}}},
     "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
               "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000,
               "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000,
-              "skiing_steps": 3_000_000, "skiing_teacher_steps": 3_000_000},
+              "skiing_steps": 3_000_000, "skiing_teacher_steps": 3_000_000,
+              "usar10_steps": 3_000_000, "usar10_teacher_steps": 7_000_000,
+              "sweep_episodes": 1000},
 }
 FOUR = ("art", "non_adaptive", "ideal", "no_advice")
 BASELINES = ("art", "iaa", "kickstarting", "distill_reward", "finetune", "random")
@@ -82,10 +93,12 @@ def _enable_compile_cache() -> None:
 
 def cmd_reproduce(args) -> int:
     only = [p.strip() for p in args.only.split(",")] if args.only else list(PARTS)
+    only = list(dict.fromkeys(ALIASES.get(p, p) for p in only))
     unknown = [p for p in only if p not in PARTS + PLANNED]
     if unknown:
         raise SystemExit(
-            f"--only: unknown part(s) {', '.join(unknown)}; known: {', '.join(PARTS + PLANNED)}"
+            f"--only: unknown part(s) {', '.join(unknown)}; known: "
+            f"{', '.join(PARTS + PLANNED + tuple(ALIASES))}"
         )
     _enable_compile_cache()
     from artjax import reference
@@ -115,6 +128,13 @@ def cmd_reproduce(args) -> int:
             path = report.plot_fig8(out)
             print(f"[fig8] wrote {path}" if path else
                   "[fig8] needs the fig3 (or fig11) tables and table_d first")
+        elif part == "fig6":
+            from artjax import runner
+
+            try:
+                _reproduce_rubble(scale, out)
+            except runner.RunError as e:
+                raise SystemExit(f"artjax reproduce [fig6/usar10]: {e}") from None
         elif part in COMPARE_PARTS:
             from artjax import runner
 
@@ -140,24 +160,44 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
                        names: tuple[str, str, str]) -> None:
     """`methods` on one env (finished runs, e.g. of another part, are skipped), then the
     part's figure and table."""
-    from dataclasses import replace
-
     from artjax import compare
     from artjax import config as C
 
-    base = C.preset(env)
-    steps = scale[f"{env}_steps"]
     where = out / env
-    base = replace(base, seeds=scale["seeds"], total_steps=steps, chunk_updates=5,
-                   teacher_steps=scale.get(f"{env}_teacher_steps", 0), out=str(where))
-    if env in scale.get("overrides", {}):
-        base = C.override(base, scale["overrides"][env])
-    print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x {steps:,} steps")
+    base = _scaled_base(env, scale, where)
+    print(f"[{part}] {env}: {', '.join(methods)}, {base.seeds} seeds x "
+          f"{base.total_steps:,} steps")
     compare.run_methods(C.validate(base), methods, where,
                         log=lambda s: print(f"[{part}/{env}] {s}", flush=True))
     figure, advice_figure, table = names
     compare.report(base, methods, where, episodes=scale["episodes"], figure=figure,
                    advice_figure=advice_figure, table=table)
+
+
+def _scaled_base(env: str, scale: dict, where: Path):
+    """The env's preset at the scale's budgets (and its overrides), runs under `where`."""
+    from artjax import config as C
+
+    base = replace(C.preset(env), seeds=scale["seeds"], total_steps=scale[f"{env}_steps"],
+                   chunk_updates=5, teacher_steps=scale.get(f"{env}_teacher_steps", 0),
+                   out=str(where))
+    if env in scale.get("overrides", {}):
+        base = C.override(base, scale["overrides"][env])
+    return base
+
+
+def _reproduce_rubble(scale: dict, out: Path) -> None:
+    """Fig. 6 and 7: the three methods' four-task sweeps on USAR with 10 rubble."""
+    from artjax import rubble_sweep
+
+    where = out / rubble_sweep.ENV
+    base = _scaled_base(rubble_sweep.ENV, scale, where)
+    print(f"[fig6] {rubble_sweep.ENV}: {', '.join(rubble_sweep.METHODS)}, each one program "
+          f"over {len(rubble_sweep.TASKS)} tasks x {base.seeds} seeds x "
+          f"{base.total_steps:,} steps")
+    path = rubble_sweep.run(base, where, scale["sweep_episodes"],
+                            log=lambda s: print(f"[fig6] {s}", flush=True))
+    print(f"[fig6] wrote {path}, {where / 'fig6.png'}, {where / 'fig7.png'}")
 
 
 def _config_flags(ap: argparse.ArgumentParser, cls, prefix: str = "") -> list[str]:
@@ -189,7 +229,10 @@ def _train_config(args):
     cfg = C.preset(env) if env in C.PRESET_ENVS else C.RunConfig(env=env)
     if args.config:
         cfg = C.override(cfg, _flatten(C.to_dict(C.load(args.config))))
-    return C.validate(C.override(cfg, flags))
+    cfg = C.override(cfg, flags)
+    if cfg.sweep_tasks and "task" not in flags and cfg.task not in cfg.sweep_tasks:
+        cfg = replace(cfg, task=cfg.sweep_tasks[0])  # --sweep-tasks alone names the tasks
+    return C.validate(cfg)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -214,8 +257,8 @@ def cmd_train(args) -> int:
     except C.ConfigError as e:
         raise SystemExit(f"artjax train: bad config: {e}") from None
     _enable_compile_cache()
-    print(f"artjax train: {cfg.env}/{cfg.task}, method {cfg.method}, {cfg.seeds} seed(s), "
-          f"{cfg.total_steps:,} steps -> {cfg.out}", flush=True)
+    print(f"artjax train: {cfg.env}/{','.join(cfg.tasks)}, method {cfg.method}, "
+          f"{cfg.seeds} seed(s), {cfg.total_steps:,} steps -> {cfg.out}", flush=True)
     try:
         runner.run(cfg, resume=bool(args.resume))
     except runner.RunError as e:
@@ -282,8 +325,11 @@ def cmd_evaluate(args) -> int:
                                        task=args.task or None)
     except runner.RunError as e:
         raise SystemExit(f"artjax evaluate: {e}") from None
-    agg = result["aggregate"]
-    print(", ".join(f"{k} {v:.3f}" for k, v in agg.items() if not k.endswith("_se")))
+    tables = result.get("per_task") or {result["task"]: result}
+    for task, table in tables.items():
+        agg = table["aggregate"]
+        print(f"{task}: " + ", ".join(f"{k} {v:.3f}" for k, v in agg.items()
+                                      if not k.endswith("_se")))
     print(f"wrote {result['file']}")
     return 0
 

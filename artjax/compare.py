@@ -45,7 +45,8 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
             log(f"[{m}] finished earlier: {run_dir}")
             continue
         resume = (run_dir / "config.json").exists()
-        log(f"[{m}] {'resuming' if resume else 'training'} {cfg.seeds} seeds x "
+        tasks = f" x {len(cfg.sweep_tasks)} tasks" if cfg.sweep_tasks else ""
+        log(f"[{m}] {'resuming' if resume else 'training'} {cfg.seeds} seeds{tasks} x "
             f"{cfg.total_steps:,} steps -> {run_dir}")
         runner.run(cfg, resume=resume, log=log)
 

@@ -224,6 +224,20 @@ class RunConfig:
     teacher_task: str = "source"  # the task of the (non-ideal) teacher
     teacher_steps: int = 0  # steps to train a missing teacher; 0 = the env preset's total_steps
     devices: int = 1  # seeds split over this many devices (on the CPU: host devices)
+    # A reward sweep: one program over these tasks x the seeds (members task-major: every
+    # seed of the first task, then the second's ...), each member trained on its own task's
+    # params. Empty: the run trains `task` alone. When set, `task` must be one of them.
+    sweep_tasks: tuple[str, ...] = ()
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The tasks trained: the sweep's, or `task` alone."""
+        return self.sweep_tasks or (self.task,)
+
+    @property
+    def members(self) -> list[tuple[str, int]]:
+        """`(task, seed)` of every member of the vmapped run, in its order."""
+        return [(t, self.seed + i) for t in self.tasks for i in range(self.seeds)]
 
     @property
     def num_updates(self) -> int:
@@ -353,6 +367,7 @@ def validate(cfg: RunConfig) -> RunConfig:
         )
     if cfg.method not in METHODS:
         raise ConfigError(f"method: unknown method {cfg.method!r}; known: {', '.join(METHODS)}")
+    _validate_sweep(cfg, tasks)
     for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
@@ -375,6 +390,25 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_adapt(cfg)
     _validate_baselines(cfg)
     return cfg
+
+
+def _validate_sweep(cfg: RunConfig, tasks) -> None:
+    if not cfg.sweep_tasks:
+        return
+    bad = [t for t in cfg.sweep_tasks if t not in tasks]
+    if bad:
+        raise ConfigError(f"sweep_tasks: unknown task(s) {', '.join(map(repr, bad))} for env "
+                          f"{cfg.env!r}; known tasks: {', '.join(tasks)}")
+    if len(set(cfg.sweep_tasks)) != len(cfg.sweep_tasks):
+        raise ConfigError(f"sweep_tasks: {list(cfg.sweep_tasks)} names a task twice; list "
+                          "each once (seeds give the repeats)")
+    if cfg.task not in cfg.sweep_tasks:
+        raise ConfigError(f"task: {cfg.task!r} is not one of sweep_tasks "
+                          f"{list(cfg.sweep_tasks)}; set task to one of them (the CLI's "
+                          "--sweep-tasks sets it to the first)")
+    if cfg.method == "ideal":
+        raise ConfigError("sweep_tasks: the ideal method's teacher is trained on the student's "
+                          "task, one teacher per task; run `ideal` once per task instead")
 
 
 def _validate_ppo(p: PPOConfig, prefix: str) -> None:
@@ -544,6 +578,9 @@ def override(cfg: RunConfig, dotted: dict[str, Any]) -> RunConfig:
         if parts[-1] not in node:
             raise ConfigError(f"{key}: unknown field; known: {', '.join(node)}")
         if isinstance(node[parts[-1]], tuple | list) and isinstance(value, str):
-            value = json.loads(value.replace("(", "[").replace(")", "]"))
+            try:
+                value = json.loads(value.replace("(", "[").replace(")", "]"))
+            except json.JSONDecodeError:  # a comma-separated list of names: a,b,c
+                value = [v.strip() for v in value.split(",") if v.strip()]
         node[parts[-1]] = value
     return from_dict(data)

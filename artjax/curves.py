@@ -111,6 +111,10 @@ def curves_from_rows(
     """`Curves` of `metric` over the updates all seeds have (see `load_metric`)."""
     if not has_metric(rows, metric):
         raise ValueError(f"{source}: no row has the metric {metric!r}")
+    tasks = {r["task"] for r in rows if "task" in r}
+    if len(tasks) > 1:
+        raise ValueError(f"{source}: rows of a sweep over {len(tasks)} tasks "
+                         f"({', '.join(sorted(tasks))}); pick one with `task=`")
     by_seed: dict[int, dict[int, dict]] = {}
     for r in rows:
         if "seed" not in r or "update" not in r:
@@ -151,17 +155,31 @@ def curves_from_rows(
 
 
 def load_metric(
-    run_dir: str | Path, metric: str = "return_mean", smooth_episodes: int | None = 100
+    run_dir: str | Path, metric: str = "return_mean", smooth_episodes: int | None = 100,
+    task: str | None = None,
 ) -> Curves:
     """One metric of a run directory as (seeds x updates) curves against env steps.
 
     Only the updates every seed has are kept (an interrupted run may be ragged); smoothing
     (episode metrics only, see the module docstring) uses each seed's full history first.
     `smooth_episodes=None` gives the raw per-update values; other metrics are never smoothed.
+    A sweep's rows (labelled by task) need `task`, the task whose members to read.
     """
     run_dir = Path(run_dir)
-    return curves_from_rows(read_rows(run_dir), metric, smooth_episodes,
+    return curves_from_rows(task_rows(read_rows(run_dir), task), metric, smooth_episodes,
                             source=str(run_dir / "metrics.jsonl"))
+
+
+def task_rows(rows: list[dict[str, Any]], task: str | None) -> list[dict[str, Any]]:
+    """The rows of one task of a sweep (`task` None: all rows, as for a one-task run)."""
+    if task is None:
+        return rows
+    out = [r for r in rows if r.get("task") == task]
+    if not out:
+        have = sorted({r["task"] for r in rows if "task" in r})
+        raise ValueError(f"no rows of task {task!r}; the run has "
+                         + (f"tasks {', '.join(have)}" if have else "no sweep tasks"))
+    return out
 
 
 def _num(v: Any) -> float:

@@ -93,37 +93,54 @@ def summarise(stats: dict[str, np.ndarray]) -> dict[str, float]:
 def evaluate_run(run_dir, episodes: int, seed: int = 12345, task: str | None = None) -> dict:
     """Evaluate each seed's final policy of a run (sampled actions) on its task, or on
     `task` (e.g. a source-trained agent on the target task); write `eval.json` (another
-    task: `eval_TASK.json`)."""
+    task: `eval_TASK.json`). A sweep's members are evaluated on their own tasks (`task`
+    not allowed) and aggregated per task: `per_task[TASK]` holds `per_seed` and
+    `aggregate` as a single-task run's file does."""
     import json
     from pathlib import Path
 
     from artjax.runner import RunError, load_run
 
     cfg, trainer, env, state = load_run(run_dir)
+    if cfg.sweep_tasks and task is not None:
+        raise RunError(f"--task: {run_dir} is a sweep over {', '.join(cfg.sweep_tasks)}; its "
+                       "members are evaluated on their own tasks, so drop --task")
     task = task or cfg.task
     if task not in env.task_names():
         raise RunError(f"--task: unknown task {task!r} for env {cfg.env!r}; known tasks: "
                        f"{', '.join(env.task_names())}")
-    params_env = env.task(task)
-    per_seed = {}
-    for i in range(cfg.seeds):
+    per_task: dict[str, dict] = {}
+    for i, (member_task, member_seed) in enumerate(cfg.members):
         net_params = jax.tree.map(lambda x, i=i: x[i], state.params)
 
         def policy(key, obs, mask, net_params=net_params):
             logits, _ = trainer.network.apply(net_params, obs, mask)
             return jax.random.categorical(key, logits)
 
-        stats = evaluate_policy(env, params_env, policy, jax.random.PRNGKey(seed + i), episodes)
-        per_seed[str(cfg.seed + i)] = summarise(stats)
+        on = member_task if cfg.sweep_tasks else task
+        # Seed s's evaluation key is the same whatever its task (and as in a plain run).
+        stats = evaluate_policy(env, env.task(on), policy,
+                                jax.random.PRNGKey(seed + member_seed - cfg.seed), episodes)
+        per_task.setdefault(on, {})[str(member_seed)] = summarise(stats)
+    tables = {t: {"per_seed": ps, "aggregate": _aggregate(ps)} for t, ps in per_task.items()}
+    result = {"env": cfg.env, "task": task, "trained_on": cfg.task, "episodes": episodes}
+    if cfg.sweep_tasks:
+        result = {"env": cfg.env, "tasks": list(cfg.sweep_tasks), "episodes": episodes,
+                  "per_task": tables}
+    else:
+        result.update(tables[task])
+    name = "eval.json" if task == cfg.task or cfg.sweep_tasks else f"eval_{task}.json"
+    result["file"] = str(Path(run_dir, name))
+    Path(result["file"]).write_text(json.dumps(result, indent=1))
+    return result
+
+
+def _aggregate(per_seed: dict[str, dict]) -> dict[str, float]:
+    """Mean over seeds of each statistic's per-seed mean, with its standard error."""
     keys = next(iter(per_seed.values())).keys()
     means = {k: [s[k] for s in per_seed.values()] for k in keys if not k.endswith("_se")}
     aggregate = {}
     for k, v in means.items():
         aggregate[k] = float(np.mean(v))
         aggregate[k + "_se"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
-    result = {"env": cfg.env, "task": task, "trained_on": cfg.task, "episodes": episodes,
-              "per_seed": per_seed, "aggregate": aggregate}
-    name = "eval.json" if task == cfg.task else f"eval_{task}.json"
-    result["file"] = str(Path(run_dir, name))
-    Path(result["file"]).write_text(json.dumps(result, indent=1))
-    return result
+    return aggregate

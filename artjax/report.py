@@ -32,9 +32,12 @@ FIGURES = (
     ("usar", "fig12", "Fig. 12: USAR, the joint-data reward model"),
     ("pacman", "fig12", "Fig. 12: Pacman, the joint-data reward model"),
     ("navigation", "fig12", "Fig. 12: navigation, the joint-data reward model"),
+    ("usar10", "fig6", "Fig. 6/7: USAR with 10 rubble, students at four rubble rewards"),
 )
-ADVICE_FIGURES = {"fig3": "fig4", "fig11": "fig11_advice", "fig5": "fig5_advice",
-                  "fig12": "fig12_advice", "fig11_baselines": "fig11_baselines_advice"}
+# The figure drawn beside each (advice probability; Fig. 7's evaluation beside Fig. 6).
+COMPANIONS = {"fig3": "fig4", "fig11": "fig11_advice", "fig5": "fig5_advice",
+              "fig12": "fig12_advice", "fig11_baselines": "fig11_baselines_advice",
+              "fig6": "fig7"}
 HOLDS, FAILS, NA, NOT_RUN = "holds", "does not hold", "not comparable", "not run yet"
 
 
@@ -129,6 +132,7 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
                      f"ART {_fmt_stat(art)}", HOLDS if ok else FAILS,
                      "holds if art_joint's CI is not entirely above ART's nor entirely "
                      "below non-adaptive's"))
+    rows += _rubble_claims(out)
     rows += _teacher_claims(out)
     gain = fig8_points(out)
     if len(gain) >= 3:
@@ -143,6 +147,49 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
         rows.append(("ART's gain over its teacher grows with D_norm (Fig. 8)",
                      f"{len(gain)} env(s) with both numbers", NOT_RUN,
                      "needs Fig. 3 and table_d for at least 3 envs"))
+    return rows
+
+
+def _rubble_claims(out: Path) -> list:
+    """Section 5.3 (Fig. 6, 7): USAR with 10 rubble, students at four rubble rewards."""
+    t = _load(out / "usar10" / "fig6.json")
+    name = "USAR 10 rubble"
+    if t is None:
+        return [(f"{name}: ART speeds up the students at rubble 0.5 and 0.25 (Fig. 6)", "-",
+                 NOT_RUN, "")]
+    per = t["per_task"]
+    moderate = [k for k in ("rubble_0.5", "rubble_0.25") if k in per]
+    rows = []
+    for other, what in (("no_advice", "no advice"), ("non_adaptive", "the non-adaptive teacher")):
+        ok = all(_below(per[k][other]["auc"], per[k]["art"]["auc"]) for k in moderate)
+        ours = "; ".join(f"{k.split('_')[1]}: ART {_fmt_stat(per[k]['art']['auc'])}, {other} "
+                         f"{_fmt_stat(per[k][other]['auc'])}" for k in moderate)
+        rows.append((f"{name}: ART's students learn faster than with {what} at rubble 0.5 "
+                     "and 0.25 (Fig. 6)", f"AUC {ours}", HOLDS if ok else FAILS,
+                     f"holds if {other}'s AUC CI is entirely below ART's at both"))
+    if all("victim_found" in per[k]["art"] for k in per):
+        beaten = [k for k in per for m in ("no_advice", "non_adaptive")
+                  if _below(per[k]["art"]["victim_found"], per[k][m]["victim_found"])]
+        at_half = "rubble_0.5" in per and all(
+            _below(per["rubble_0.5"][m]["victim_found"], per["rubble_0.5"]["art"]["victim_found"])
+            for m in ("no_advice", "non_adaptive"))
+        ours = "; ".join(
+            f"{k.split('_')[1]}: " + ", ".join(f"{m} {per[k][m]['victim_found']['mean']:.1f}%"
+                                               for m in ("art", "non_adaptive", "no_advice"))
+            for k in per)
+        rows.append((f"{name}: ART's students find the victim more often than the others' "
+                     "(Fig. 7 right)", ours, HOLDS if at_half and not beaten else FAILS,
+                     "holds if at rubble 0.5 both others' CIs lie entirely below ART's and at "
+                     "no reward does one lie entirely above it"
+                     + (f"; above it at {', '.join(sorted(set(beaten)))}" if beaten else "")))
+        removed = [per[k]["no_advice"]["rubble_removed"]["mean"] for k in t["tasks"]]
+        ok = all(a >= b for a, b in zip(removed, removed[1:], strict=False))
+        rows.append((f"{name}: less rubble removed as its reward falls (Fig. 7 left)",
+                     "no advice: " + ", ".join(f"{k.split('_')[1]} {v:.1f}%"
+                                               for k, v in zip(t["tasks"], removed, strict=True)),
+                     HOLDS if ok else FAILS,
+                     "holds if the students without advice remove no more rubble at each "
+                     "lower reward (means)"))
     return rows
 
 
@@ -279,7 +326,7 @@ def write(out: Path, scale: str = "cpu", not_available=(), timings: dict | None 
         if not (out / env / f"{stem}.png").exists():
             continue
         parts += [f"## {what}", "", f"![{stem}]({env}/{stem}.png)"]
-        adv = ADVICE_FIGURES.get(stem)
+        adv = COMPANIONS.get(stem)
         if adv and (out / env / f"{adv}.png").exists():
             parts += ["", f"![{adv}]({env}/{adv}.png)"]
         parts += ["", _table_body(out / env / f"{stem}.md"), ""]

@@ -46,11 +46,35 @@ class NonFiniteLoss(RunError):
 
 
 def seed_keys(cfg: config_lib.RunConfig) -> jax.Array:
-    """One raw PRNG key per seed: seed `cfg.seed + i` for i in range(cfg.seeds), then the
-    padding seeds that make the count a multiple of `cfg.devices` (computed, never
-    reported; `artjax.parallel`)."""
-    n = parallel.padded_seeds(cfg.seeds, cfg.devices)
-    return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(n)])
+    """One raw PRNG key per member (`cfg.members`): seed `cfg.seed + i` for i in
+    range(cfg.seeds), once per task of a sweep (a sweep member's key is that of the same
+    seed trained alone, so it ends with that run's result), then the padding members that
+    make the count a multiple of `cfg.devices` (computed, never reported;
+    `artjax.parallel`)."""
+    seeds = [s for _, s in cfg.members]
+    n = parallel.padded_seeds(len(seeds), cfg.devices)
+    seeds += [cfg.seed + cfg.seeds + i for i in range(n - len(seeds))]
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+
+
+def member_params(env, cfg: config_lib.RunConfig):
+    """A sweep's env params stacked per member (padded as `seed_keys`), or None for a run
+    of one task (its params are then a constant of the compiled program)."""
+    if not cfg.sweep_tasks:
+        return None
+    params = [env.task(t) for t, _ in cfg.members]
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *params)
+    return parallel.pad(stacked, parallel.padded_seeds(len(params), cfg.devices))
+
+
+def over_members(fn, env_params, sweep_params, devices: int):
+    """`fn(x, env_params)` (x: one member's key or state) vmapped over the members and
+    jitted over the devices: with the task's params as a constant, or for a sweep with
+    each member's own params (`sweep_params`, stacked) as a second argument."""
+    if sweep_params is None:
+        return parallel.jit_over_seeds(jax.vmap(lambda x: fn(x, env_params)), devices)
+    jitted = parallel.jit_over_seeds(jax.vmap(fn), devices)
+    return lambda x: jitted(x, sweep_params)
 
 
 class Checkpoints:
@@ -154,14 +178,26 @@ class Progress:
         print(line, end=end, file=self.stream, flush=True)
 
 
-def _rows(metrics: dict, seeds: list[int], first_update: int, names) -> list[dict]:
-    """(S, U) metric arrays -> one JSON row per seed per update (NaN -> null)."""
+def _labels(cfg: config_lib.RunConfig) -> list[dict]:
+    """Each member's identity in the metric rows: `{"seed": s}`, in a sweep also
+    `{"task": t}`."""
+    if not cfg.sweep_tasks:
+        return [{"seed": s} for _, s in cfg.members]
+    return [{"seed": s, "task": t} for t, s in cfg.members]
+
+
+def _name(label: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in label.items())
+
+
+def _rows(metrics: dict, labels: list[dict], first_update: int, names) -> list[dict]:
+    """(M, U) metric arrays -> one JSON row per member per update (NaN -> null)."""
     arrays = {k: np.asarray(v) for k, v in metrics.items()}
     num_updates = next(iter(arrays.values())).shape[1]
     rows = []
     for u in range(num_updates):
-        for s, seed in enumerate(seeds):
-            row = {"seed": seed, "update": first_update + u + 1}
+        for s, label in enumerate(labels):
+            row = {**label, "update": first_update + u + 1}
             for k in names:
                 v = arrays[k][s, u].item()
                 row[k] = None if isinstance(v, float) and not math.isfinite(v) else v
@@ -169,13 +205,13 @@ def _rows(metrics: dict, seeds: list[int], first_update: int, names) -> list[dic
     return rows
 
 
-def _check_finite(metrics: dict, seeds: list[int], first_update: int) -> None:
+def _check_finite(metrics: dict, labels: list[dict], first_update: int) -> None:
     loss = np.asarray(metrics["total_loss"])
     bad = ~np.isfinite(loss)
     if bad.any():
         s, u = map(int, np.argwhere(bad)[0])
         raise NonFiniteLoss(
-            f"non-finite loss (seed {seeds[s]}, update {first_update + u + 1}); the run stops "
+            f"non-finite loss ({_name(labels[s])}, update {first_update + u + 1}); the run stops "
             "here and keeps its last good checkpoint. Lower ppo.lr or check the reward scale."
         )
 
@@ -216,7 +252,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     if not resume:
         config_lib.save(cfg, cfg_path)
 
-    seeds = [cfg.seed + i for i in range(cfg.seeds)]
+    labels = _labels(cfg)
     devices = cfg.devices
     try:
         parallel.check_devices(devices)
@@ -224,7 +260,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         raise RunError(str(e)) from None
     if devices > 1 and hasattr(env, "host_state"):
         raise RunError(f"devices: {cfg.env} steps host emulators; run it on one device")
-    init = parallel.jit_over_seeds(jax.vmap(lambda k: trainer.init(k, env_params)), devices)
+    sweep_params = parallel.shard(member_params(env, cfg), devices)
+    init = over_members(trainer.init, env_params, sweep_params, devices)
     # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a
     # few: advising, adapting, after the cut-off). No buffer donation: on Ctrl-C the last
     # completed state must still be there to save.
@@ -232,8 +269,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
 
     def chunk_fn(state, plan):
         if plan not in compiled:
-            compiled[plan] = parallel.jit_over_seeds(
-                jax.vmap(lambda s: trainer.run_chunk(s, env_params, plan)), devices)
+            compiled[plan] = over_members(
+                lambda s, p: trainer.run_chunk(s, p, plan), env_params, sweep_params, devices)
         return compiled[plan](state)
 
     ckpts = Checkpoints(run_dir)
@@ -273,12 +310,12 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 plan = trainer.chunk_plan(chunk)
                 t0 = time.perf_counter()
                 new_state, metrics = chunk_fn(state, plan)
-                metrics = parallel.trim(jax.device_get(metrics), cfg.seeds)
+                metrics = parallel.trim(jax.device_get(metrics), len(labels))
                 timing.add_chunk(plan, time.perf_counter() - t0)
-                _check_finite(metrics, seeds, chunk * cfg.chunk_updates)
+                _check_finite(metrics, labels, chunk * cfg.chunk_updates)
                 current = (new_state, host.capture(new_state) if host is not None else None)
                 state = new_state
-                for row in _rows(metrics, seeds, chunk * cfg.chunk_updates,
+                for row in _rows(metrics, labels, chunk * cfg.chunk_updates,
                                  trainer.metric_names):
                     mf.write(json.dumps(row) + "\n")
                 mf.flush()
@@ -376,7 +413,7 @@ def load_run(run_dir: str | Path, host_state: bool = False):
     teacher = (teachers.load_teacher(teachers.teacher_dir_of(cfg))
                if cfg.method in teachers.ADVISING else None)
     trainer = make_train(env, cfg, teacher)
-    init = jax.vmap(lambda k: trainer.init(k, env_params))
+    init = over_members(trainer.init, env_params, member_params(env, cfg), 1)
     abstract = jax.eval_shape(init, seed_keys(cfg))
     ckpts = Checkpoints(run_dir)
     state = ckpts.restore(abstract)

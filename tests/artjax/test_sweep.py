@@ -1,0 +1,130 @@
+"""A reward sweep: one vmapped program over tasks x seeds gives each member the result of
+its task trained alone, writes rows labelled by task, resumes, and evaluates every member
+on its own task."""
+
+import json
+from dataclasses import replace
+
+import jax
+import numpy as np
+import pytest
+
+from artjax import config as C
+from artjax import curves, evaluate, rubble_sweep, runner
+
+pytestmark = pytest.mark.timeout(600)
+TASKS = ("rubble_0.5", "rubble_0.0625")
+# Per-update values that are functions of the actions taken (exact), and the loss
+# diagnostics, computed beside the gradients, which XLA may vectorise differently when the
+# task's params are a vmapped argument instead of a constant (last bits only).
+EXACT = ("env_steps", "return_mean", "episode_length_mean", "episodes", "lr", "entropy_coef")
+
+
+def tiny(out, **kw) -> C.RunConfig:
+    base = C.preset("usar10")
+    ppo = replace(base.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
+                  network=replace(base.ppo.network, hidden=(16,)))
+    cfg = replace(base, method="no_advice", seeds=2, total_steps=8 * 16 * 4, chunk_updates=2,
+                  out=str(out), ppo=ppo)
+    return C.validate(replace(cfg, **kw))
+
+
+def rows(run_dir):
+    return [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
+
+
+def test_sweep_members_equal_their_single_task_runs(tmp_path):
+    sweep = tiny(tmp_path / "no_advice", sweep_tasks=TASKS)
+    assert sweep.members == [(t, s) for t in TASKS for s in (0, 1)]
+    state, _ = runner.run(sweep, progress=False)
+    swept = rows(tmp_path / "no_advice")
+    assert {r["task"] for r in swept} == set(TASKS) and len(swept) == 4 * 4
+    weights = np.asarray(runner.member_params(envs_make("usar10"), sweep).reward_weights)
+    assert weights[:, 0].tolist() == [0.5, 0.5, 0.0625, 0.0625]
+    for i, task in enumerate(TASKS):
+        alone, _ = runner.run(tiny(tmp_path / task, task=task), progress=False)
+        mine = [r for r in swept if r["task"] == task]
+        theirs = rows(tmp_path / task)
+        assert [(r["seed"], r["update"]) for r in mine] == [
+            (r["seed"], r["update"]) for r in theirs]
+        for a, b in zip(mine, theirs, strict=True):
+            for k, v in b.items():
+                if k in EXACT or k in ("seed", "update"):
+                    assert a[k] == v, (task, k)
+                elif v is not None:
+                    np.testing.assert_allclose(a[k], v, rtol=1e-4, atol=1e-6, err_msg=k)
+        for x, y in zip(jax.tree.leaves(alone.params), jax.tree.leaves(
+                jax.tree.map(lambda p, i=i: p[2 * i:2 * i + 2], state.params)), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # The tasks really differ: rubble pays 8x more in the first, so the returns differ.
+    r0 = [r["return_mean"] for r in swept if r["task"] == TASKS[0] and r["return_mean"]]
+    r1 = [r["return_mean"] for r in swept if r["task"] == TASKS[1] and r["return_mean"]]
+    assert r0 != r1
+
+    result = evaluate.evaluate_run(tmp_path / "no_advice", episodes=16)
+    assert set(result["per_task"]) == set(TASKS)
+    for task in TASKS:
+        table = result["per_task"][task]
+        assert set(table["per_seed"]) == {"0", "1"}
+        assert 0.0 <= table["aggregate"]["rubble_removed"] <= 1.0
+    # A member evaluated alone on its task gives its sweep entry.
+    alone = evaluate.evaluate_run(tmp_path / TASKS[1], episodes=16)
+    got = result["per_task"][TASKS[1]]["per_seed"]["1"]["victim_found"]
+    assert got == pytest.approx(alone["per_seed"]["1"]["victim_found"])
+    with pytest.raises(runner.RunError, match="drop --task"):
+        evaluate.evaluate_run(tmp_path / "no_advice", episodes=4, task=TASKS[0])
+
+    # Fig. 6 and 7 from these files alone: a panel per task, the evaluation's table.
+    table = rubble_sweep.write(tmp_path, ["no_advice"])
+    assert (tmp_path / "fig6.png").exists() and (tmp_path / "fig7.png").exists()
+    md = table.read_text()
+    for task in TASKS:
+        assert f"| {task.split('_')[1]} | no_advice |" in md
+    saved = json.loads((tmp_path / "fig6.json").read_text())
+    half = saved["per_task"]["rubble_0.5"]["no_advice"]
+    assert half["victim_found"]["mean"] == pytest.approx(
+        100 * result["per_task"]["rubble_0.5"]["aggregate"]["victim_found"])
+    with pytest.raises(ValueError, match="sweep over 2 tasks"):
+        curves.load_metric(tmp_path / "no_advice")
+
+
+def test_sweep_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    from tests.artjax.helpers import crash_after
+
+    cfg = tiny(tmp_path / "full", sweep_tasks=TASKS, seeds=1)
+    full, _ = runner.run(cfg, progress=False)
+    stopped = replace(cfg, out=str(tmp_path / "stopped"))
+    crash_after(monkeypatch, 1, KeyboardInterrupt())
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(stopped, progress=True)
+    monkeypatch.undo()
+    resumed, _ = runner.run(stopped, resume=True, progress=False)
+    for x, y in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert rows(tmp_path / "full") == rows(tmp_path / "stopped")
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"sweep_tasks": ("rubble_0.5", "nope")}, "sweep_tasks: unknown task"),
+    ({"sweep_tasks": ("rubble_0.5", "rubble_0.5")}, "names a task twice"),
+    ({"sweep_tasks": ("rubble_0.25",), "task": "rubble_0.5"}, "task: 'rubble_0.5' is not one"),
+    ({"sweep_tasks": TASKS, "method": "ideal"}, "one teacher per task"),
+])
+def test_bad_sweeps_are_refused_before_compiling(tmp_path, kw, field):
+    with pytest.raises(C.ConfigError, match=field):
+        tiny(tmp_path / "x", **kw)
+
+
+def test_cli_sweep_flag_takes_a_comma_list():
+    from artjax import cli
+
+    args = cli.build_parser().parse_args(
+        ["train", "--env", "usar10", "--sweep-tasks", "rubble_0.25,rubble_0.125"])
+    cfg = cli._train_config(args)
+    assert cfg.sweep_tasks == ("rubble_0.25", "rubble_0.125") and cfg.task == "rubble_0.25"
+
+
+def envs_make(name):
+    import envs
+
+    return envs.make(name)
