@@ -33,11 +33,13 @@ lock: install
 	  echo '# `make install` applies them with `pip -c constraints.txt`; regenerate with `make lock`.'; \
 	  cat constraints.txt.new; } > constraints.txt && rm constraints.txt.new
 
-# Benchmarks (need the `bench` extra: the CPU build of torch 2.13.0, for the PPO peer).
+# Benchmarks (need the `bench` extra: the CPU build of torch 2.13.0 for the PPO peer, Jumanji
+# for the Pacman peer): every benchmark side by side (benchmarks/suite.json), then the
+# generated section of benchmarks/RESULTS.md (about 40 min on the 2-core CPU machine).
 bench: install
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,bench]'
-	$(BIN)/python benchmarks/env_throughput.py
-	$(BIN)/python benchmarks/ppo_throughput.py
+	$(BIN)/python benchmarks/suite.py
+	$(BIN)/python benchmarks/results_section.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

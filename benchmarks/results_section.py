@@ -1,0 +1,325 @@
+"""Write `make bench`'s results (benchmarks/suite.json) into benchmarks/RESULTS.md.
+
+Only the generated section between the two markers below is rewritten; the hand-written
+analysis around it is kept. Without markers the section goes before the file's first `## `
+heading. One table per comparison with its ratios, the issue-9 targets (which hold), and the
+machine.
+
+    python benchmarks/results_section.py                       # suite.json -> RESULTS.md
+    python benchmarks/results_section.py --suite /tmp/s.json --results /tmp/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parent
+BEGIN = "<!-- make bench: begin -->"
+END = "<!-- make bench: end -->"
+ENV_TARGET_ENVS = 1024  # the env-stepping ratio is read at this batch (the largest if absent)
+
+
+def _f(x, fmt="{:,.0f}", none="-"):
+    return none if x is None else fmt.format(x)
+
+
+def _ratio(x):
+    return _f(x, "{:.2f}x")
+
+
+def _table(head: list[str], rows: list[list]) -> list[str]:
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return out
+
+
+QUICK = {"on": False}  # set by render: a --quick run judges no target
+
+
+def _holds(ok) -> str:
+    if QUICK["on"] and ok is not None:
+        return "n/a (--quick)"
+    return "n/a" if ok is None else ("**yes**" if ok else "**no**")
+
+
+# --- the tables ------------------------------------------------------------------------------
+def machine_lines(s: dict) -> list[str]:
+    m = s.get("machine", {})
+    v = m.get("versions", {})
+    vers = ", ".join(f"{k} {x}" for k, x in v.items() if x)
+    ram = f"{m['ram_gb']:.0f} GB RAM" if m.get("ram_gb") else "RAM unknown"
+    lines = [f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores "
+             f"({m.get('cores_usable', '?')} usable), {ram}, Python {m.get('python', '?')}; "
+             f"{vers}. Run {m.get('date', '?')}, load average {m.get('load_average_start', 0):.1f}"
+             f" at the start, {m.get('load_average_end', 0):.1f} at the end; suite wall time "
+             f"{s.get('wall_s', 0) / 60:.1f} min."]
+    if m.get("note"):
+        lines += ["", f"Note: {m['note']}"]
+    if s.get("quick"):
+        lines += ["", "**A `--quick` smoke run: tiny sizes, 1 repeat; its numbers mean nothing.**"]
+    return lines
+
+
+def env_rows(part: dict) -> tuple[list[str], dict]:
+    rows = part.get("rows", [])
+    by = {}
+    for r in rows:
+        by.setdefault(r["num_envs"], {})[(r["impl"], r["env"])] = r
+    out = []
+    for n in sorted(by):
+        g = by[n]
+        numpy = g.get(("numpy+gymnasium", "usar"))
+        jum = g.get(("jumanji", "PacMan-v1"))
+        for (impl, env), r in sorted(g.items(), key=lambda kv: kv[0][1]):
+            if impl != "jax":
+                continue
+            peer, ratio = "-", None
+            if env == "usar" and numpy:
+                peer, ratio = f"NumPy+gymnasium USAR {numpy['steps_per_s']:,.0f}", \
+                    r["steps_per_s"] / numpy["steps_per_s"]
+            elif env == "pacman" and jum:
+                peer, ratio = f"Jumanji PacMan-v1 {jum['steps_per_s']:,.0f}", \
+                    r["steps_per_s"] / jum["steps_per_s"]
+            out.append([env, f"{n:,}", _f(r["steps_per_s"]), peer,
+                        f"**{ratio:.1f}x**" if ratio else "-", _f(r["compile_s"], "{:.1f}")])
+    # The target: USAR vs the NumPy peer at ENV_TARGET_ENVS (else the largest batch run).
+    with_peer = [n for n in by if ("numpy+gymnasium", "usar") in by[n] and ("jax", "usar")
+                 in by[n]]
+    target = {}
+    if with_peer:
+        n = ENV_TARGET_ENVS if ENV_TARGET_ENVS in with_peer else max(with_peer)
+        target = {"envs": n, "ratio": by[n][("jax", "usar")]["steps_per_s"]
+                  / by[n][("numpy+gymnasium", "usar")]["steps_per_s"]}
+    lines = [f"Command: `{part.get('command', '')}` (JAX: median of the timed runs after a "
+             "compiling one; random legal actions, auto-reset included).", ""]
+    lines += _table(["env", "envs", "JAX steps/s", "peer steps/s", "JAX / peer",
+                     "JAX compile s"], out)
+    return lines, target
+
+
+def ppo_rows(part: dict) -> tuple[list[str], dict]:
+    peak = part.get("matmul_peak")
+    rows = []
+    for r in part.get("rows", []):
+        side = "torch" if r["impl"].startswith("torch") else "JAX"
+        label = {"objects": "`objects` MLP (compact)", "authors_cnn": "authors' CNN (paper)"}
+        rows.append([label.get(r["network"], r["network"]), f"{side} ({r['impl']})",
+                     r["seeds"], r.get("devices", "-"), _f(r["steps_per_s"]),
+                     _ratio(r.get("ratio_vs_torch")),
+                     _f(100 * r["fraction_of_matmul_peak"], "{:.1f}%"),
+                     _f(r.get("first_update_s"), "{:.1f} s"),
+                     _f(r.get("peak_rss_mb"), "{:,.0f} MB")])
+    jax_rows = [r for r in part.get("rows", []) if not r["impl"].startswith("torch")]
+    compact5 = [r for r in jax_rows if r["network"] == "objects" and r["seeds"] == 5]
+    cnn = [r for r in jax_rows if r["network"] == "authors_cnn"]
+    target = {
+        "compact5": max(compact5, key=lambda r: r["ratio_vs_torch"] or 0) if compact5 else None,
+        "cnn": max(cnn, key=lambda r: r["ratio_vs_torch"] or 0) if cnn else None,
+        "cnn_peak": max(cnn, key=lambda r: r["fraction_of_matmul_peak"]) if cnn else None,
+    }
+    lines = [f"Command: `{part.get('command', '')}`; SPEC.md's USAR settings (batch 8192 = 64 "
+             f"envs x 128 steps, minibatch 256, 4 epochs); steps/s from the median of "
+             f"{part.get('timed_updates', '?')} timed updates after the first (compiling) one; "
+             f"float32 matmul peak in this run **{_f(peak and peak / 1e9, '{:.0f}')} GFLOP/s**.",
+             ""]
+    lines += _table(["network", "side", "seeds", "devices", "steps/s (all seeds)", "vs torch",
+                     "of matmul peak", "first update", "peak RSS"], rows)
+    return lines, target
+
+
+def art_rows(part: dict) -> tuple[list[str], dict]:
+    envs = part.get("envs", {})
+    split_rows, compile_rows = [], []
+    fits, compiles, recompiled, rechecked = [], [], [], 0
+    methods = []
+    for env, d in envs.items():
+        for m in d["methods"]:
+            if m["method"] not in methods:
+                methods.append(m["method"])
+            compiles.append((m["first_chunk_compile_s"], env, m["method"]))
+            recompiled += [(env, m["method"])] if m["recompiled"] or m["max_traces"] > 1 else []
+            rechecked += m["rechecked_chunks"]
+            if "split" in m:
+                s, p = m["split"], m["projection"]
+                fits.append((p["fit_fraction"], s["fit_fraction"], env, m["method"],
+                             p["at_preset_scale"]))
+                split_rows.append([
+                    env, m["method"], _f(s["fit_s"], "{:.2f}"), _f(s["student_s"], "{:.2f}"),
+                    _f(s["adapt_s"], "{:.2f}"), _f(s["total_s"], "{:.2f}"),
+                    _f(100 * s["fit_fraction"], "{:.1f}%"),
+                    f"{_f(p['fit_s'], '{:.1f}')} / {_f(p['student_s'], '{:.0f}')} / "
+                    f"{_f(p['adapt_s'], '{:.0f}')} s", f"**{100 * p['fit_fraction']:.1f}%**"])
+    for m in methods:
+        cells = [m]
+        for d in envs.values():
+            row = next((x for x in d["methods"] if x["method"] == m), None)
+            cells.append("-" if row is None else
+                         f"{row['first_chunk_compile_s']:.1f} (init {row['init_compile_s']:.1f}; "
+                         f"{len(row['programs'])} prog., all {row['compile_total_s']:.1f})")
+        compile_rows.append(cells)
+    first = next(iter(envs.values()), {})
+    teachers = "; ".join(f"{e}: {d['teacher']}" for e, d in envs.items())
+    cfgs = "; ".join(
+        f"{e}: batch {c['batch']:,}, D_T {c['teacher_steps']:,} steps, TTI "
+        f"{c['adapt_iterations']} x {c['teacher_batch']:,}"
+        for e, c in ((e, d["methods"][0]["config"]) for e, d in envs.items() if d["methods"]))
+    lines = [f"Command: `{part.get('command', '')}`: each env's preset (networks, batches, "
+             f"D_T size, the teacher's iterations per adaptation) for {first.get('updates', '?')} "
+             "chunks of one update, 1 seed, ART's schedule moved so it adapts once (after "
+             "update 3); no persistent compilation cache. Sizes: " + cfgs + ". Teachers: "
+             + teachers + ".", "",
+             "Time split of the adapting methods (median of "
+             f"{first.get('repeats', '?')} passes with the compiled programs; fit = collecting "
+             "D_T with the teacher and fitting M, the whole of `init`; adaptation = fitting E "
+             "on D_S and the teacher's PPO iterations, the adaptation chunk less one student "
+             "update). The last two columns put the measured costs onto the preset's whole "
+             "schedule (all its updates, each at the cost of its kind, and all its "
+             "adaptations; plain updates after the cut-off costed as advising ones): what one "
+             "seed's ART run would spend.", ""]
+    lines += _table(["env", "method", "fit s", "student s", "adaptation s", "pass s",
+                     "fit share (pass)", "preset run: fit / student / adaptation",
+                     "fit share (preset run)"], split_rows)
+    lines += ["", "Compile time per method (s): the first chunk's program (trace + lowering + "
+              "XLA compile), then `init`'s, the number of chunk programs the run compiled (one "
+              "per distinct plan of the schedule) and all of them together:", ""]
+    lines += _table(["method", *envs.keys()], compile_rows)
+    target = {"fits": fits, "compiles": compiles, "recompiled": recompiled,
+              "rechecked": rechecked}
+    return lines, target
+
+
+def skiing_rows(part: dict) -> list[str]:
+    rows = [[r["workers"], _f(r.get("rollout_sps")), _f(r.get("loop_sps")),
+             _f(None if r.get("overhead") is None else 100 * r["overhead"], "{:+.1f}%"),
+             r["cells"].get("speed-up vs 1 worker (rollout / loop)", "-")]
+            for r in part.get("rows", [])]
+    lines = [f"Command: `{part.get('command', '')}` ({part.get('header', '')}). Overhead: the "
+             "jitted rollout (JAX policy, the emulators behind `pure_callback`) against the same "
+             "frames stepped from a Python loop.", ""]
+    lines += _table(["workers", "jitted rollout (agent steps/s)", "Python loop, same frames",
+                     "callback overhead", "speed-up vs 1 worker (rollout / loop)"], rows)
+    return lines
+
+
+def rss_rows(parts: dict) -> list[str]:
+    """Peak RSS of every benchmark process (each ran alone)."""
+    rows = []
+    if "env" in parts:
+        rows.append(["env stepping (all envs and peers, every batch size)",
+                     _f(parts["env"].get("peak_rss_mb"), "{:,.0f} MB")])
+    for r in parts.get("ppo", {}).get("rows", []):
+        rows.append([f"PPO {r['network']}, {r['impl']}, {r['seeds']} seed(s), "
+                     f"{r.get('devices', 1)} device(s)", _f(r.get("peak_rss_mb"), "{:,.0f} MB")])
+    for e, d in parts.get("art", {}).get("envs", {}).items():
+        rows.append([f"ART pipeline, {e} (all its methods)", _f(d.get("peak_rss_mb"),
+                                                                "{:,.0f} MB")])
+    if "skiing" in parts:
+        rows.append(["Skiing (main process; the emulator workers apart)",
+                     _f(parts["skiing"].get("peak_rss_mb"), "{:,.0f} MB")])
+    return _table(["process", "peak RSS"], rows)
+
+
+def target_rows(env_t, ppo_t, art_t) -> list[str]:
+    rows = []
+    if ppo_t is not None:
+        c5 = ppo_t["compact5"]
+        rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
+                     f"{c5['ratio_vs_torch']:.2f}x (best 5-seed row: {c5.get('devices', 1)} "
+                     "device(s))" if c5 else "not measured",
+                     _holds(c5["ratio_vs_torch"] >= 20 if c5 else None)])
+        cnn, cp = ppo_t["cnn"], ppo_t["cnn_peak"]
+        rows.append(["PPO, paper-sized network: >= 3x the torch peer",
+                     f"{cnn['ratio_vs_torch']:.2f}x (best JAX row: {cnn['seeds']} seed(s), "
+                     f"{cnn.get('devices', 1)} device(s))" if cnn else "not measured",
+                     _holds(cnn["ratio_vs_torch"] >= 3 if cnn else None)])
+        rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
+                     f"{100 * cp['fraction_of_matmul_peak']:.1f}%" if cp else "not measured",
+                     _holds(cp["fraction_of_matmul_peak"] >= 0.8 if cp else None)])
+    if env_t is not None:
+        rows.append(["Env stepping (USAR): >= 50x the NumPy peer",
+                     f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs" if env_t else
+                     "not measured", _holds(env_t["ratio"] >= 50 if env_t else None)])
+    if art_t is not None:
+        fits = art_t["fits"]
+        worst = max(fits) if fits else None
+        at_scale = all(f[4] for f in fits)
+        rows.append(["Reward-model fitting < 10% of an ART run (projected onto the preset's "
+                     "schedule; the 5-update pass's share beside it)",
+                     (f"at most {100 * worst[0]:.1f}% ({worst[2]}, {worst[3]}); pass shares "
+                      + ", ".join(f"{f[2]} {f[3]} {100 * f[1]:.0f}%" for f in fits)
+                      + ("" if at_scale else "; not at the preset's sizes (--quick)"))
+                     if fits else "not measured",
+                     _holds(worst[0] < 0.10 if fits and at_scale else None)])
+        comp = art_t["compiles"]
+        worst_c = max(comp) if comp else None
+        rows.append(["First-chunk compile < 30 s per method",
+                     f"at most {worst_c[0]:.1f} s ({worst_c[1]}, {worst_c[2]}) over "
+                     f"{len(comp)} env x method runs" if comp else "not measured",
+                     _holds(worst_c[0] < 30 if comp else None)])
+        rc = art_t["recompiled"]
+        rows.append(["No recompilation after the first chunk (chex.assert_max_traces(n=1) per "
+                     "chunk program; no XLA compile for an already compiled plan)",
+                     f"{len(rc)} run(s) recompiled over {art_t['rechecked']} re-run chunks"
+                     + (": " + ", ".join(f"{e} {m}" for e, m in rc) if rc else ""),
+                     _holds(not rc if comp else None)])
+    return _table(["target (issue 9)", "measured", "holds"], rows)
+
+
+def render(s: dict) -> str:
+    parts, errors = s.get("parts", {}), s.get("errors", {})
+    QUICK["on"] = bool(s.get("quick"))
+    body = ["## `make bench`: the latest run (generated)", "",
+            "Written by `benchmarks/results_section.py` from `benchmarks/suite.json` (`make "
+            "bench`); everything between the markers is overwritten on the next run. Each "
+            "comparison ran side by side in this one run.", ""]
+    body += machine_lines(s)
+    sections, env_t, ppo_t, art_t = [], None, None, None
+    if "env" in parts:
+        lines, env_t = env_rows(parts["env"])
+        sections += [("Environment stepping", lines)]
+    if "ppo" in parts:
+        lines, ppo_t = ppo_rows(parts["ppo"])
+        sections += [("PPO against the torch peer", lines)]
+    if "art" in parts:
+        lines, art_t = art_rows(parts["art"])
+        sections += [("The ART pipeline: time split, compile time, recompilation", lines)]
+    if "skiing" in parts:
+        sections += [("Skiing: the callback's overhead", skiing_rows(parts["skiing"]))]
+    body += ["", "### Issue 9 targets", ""] + target_rows(env_t, ppo_t, art_t)
+    for title, lines in sections:
+        body += ["", f"### {title}", ""] + lines
+    if parts:
+        body += ["", "### Peak RSS", ""] + rss_rows(parts)
+    if errors:
+        body += ["", "### Benchmarks that failed in this run", ""]
+        body += [f"- {k}: {v.splitlines()[0][:300]}" for k, v in errors.items()]
+    return "\n".join([BEGIN, *body, END]) + "\n"
+
+
+def update(text: str, section: str) -> str:
+    """`text` with its generated section replaced by `section` (inserted before the first
+    `## ` heading, or at the end, when there is none)."""
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        _, tail = rest.split(END, 1)
+        return head + section.rstrip("\n") + tail
+    lines = text.splitlines(keepends=True)
+    at = next((i for i, ln in enumerate(lines) if ln.startswith("## ")), len(lines))
+    return "".join(lines[:at]) + section + "\n" + "".join(lines[at:])
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--suite", type=Path, default=BENCH / "suite.json")
+    ap.add_argument("--results", type=Path, default=BENCH / "RESULTS.md")
+    args = ap.parse_args(argv)
+    section = render(json.loads(args.suite.read_text()))
+    text = args.results.read_text() if args.results.exists() else "# Benchmark results\n"
+    args.results.write_text(update(text, section))
+    print(f"wrote the generated section of {args.results}")
+
+
+if __name__ == "__main__":
+    main()

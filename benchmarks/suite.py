@@ -1,0 +1,294 @@
+"""`make bench`: every benchmark in one run, side by side, written to one JSON file.
+
+Each benchmark runs as its own process (its peak RSS is its own; host devices for the
+seeds-over-devices rows must be set before JAX starts):
+
+- env stepping: `env_throughput.py` (JAX envs, the NumPy USAR peer, Jumanji's PacMan);
+- PPO: `ppo_throughput.py --one ...` per row (the torch peer, JAX with 1 and 5 seeds, the
+  5 seeds over 1, 2 and 5 host devices; the authors' CNN), and the float32 matmul peak;
+- the ART pipeline: `art_pipeline.py` per env (compile time per method, recompilation,
+  the split of an ART run into fitting, student and teacher adaptation);
+- Skiing's callback overhead: `skiing_throughput.py`, its Markdown table parsed.
+
+Every timing inside them is a median of `--repeats` (3) timed runs after a compiling one.
+`--quick` is a smoke run (tiny sizes, 1 repeat, a subset; its numbers mean nothing). Then
+`python benchmarks/results_section.py` writes the generated section of `benchmarks/RESULTS.md`.
+
+    python benchmarks/suite.py                      # the whole suite -> benchmarks/suite.json
+    python benchmarks/suite.py --quick --out /tmp/suite.json
+    python benchmarks/suite.py --only ppo,skiing    # a subset (the others are left out)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+PARTS = ("env", "ppo", "art", "skiing")
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+
+
+def machine(note: str = "") -> dict:
+    """CPU model, cores, memory, load and the versions that matter."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    ram_gb = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                ram_gb = int(line.split()[1]) / 1024**2
+    except OSError:
+        pass
+    versions = {}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "numpy", "torch", "jumanji", "ale-py"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "cpu": cpu, "cores": os.cpu_count(),
+        "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "ram_gb": ram_gb, "python": platform.python_version(), "platform": platform.platform(),
+        "versions": versions, "load_average_start": os.getloadavg()[0],
+        "date": datetime.datetime.now().isoformat(timespec="seconds"), "note": note,
+    }
+
+
+def run(cmd: list[str], log: Path, env: dict | None = None, timeout: float | None = None):
+    """Run `cmd` with output to `log`: `(returncode, wall_s, peak_rss_mb, output)`. The
+    child's peak RSS comes from `os.wait4` (its own and its waited-for children's max)."""
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT,
+                                env={**os.environ, **(env or {})})
+        deadline = None if timeout is None else t0 + timeout
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if deadline is not None and time.perf_counter() > deadline:
+                proc.kill()
+                pid, status, usage = os.wait4(proc.pid, 0)
+                break
+            time.sleep(0.05)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return (proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 1024,
+            log.read_text(errors="replace"))
+
+
+class Suite:
+    def __init__(self, args):
+        self.args = args
+        self.py = sys.executable
+        self.tmp = Path(tempfile.mkdtemp(prefix="artjax-bench-"))
+        self.logs = Path(args.logs) if args.logs else self.tmp
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.env = {"PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+    def say(self, msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    def script(self, name: str, *extra, env=None, log=None):
+        log = self.logs / (log or f"{Path(name).stem}.log")
+        rc, wall, rss, out = run([self.py, str(BENCH / name), *map(str, extra)], log,
+                                 env={**self.env, **(env or {})})
+        if rc != 0:
+            tail = "\n".join(out.strip().splitlines()[-15:])
+            raise RuntimeError(f"{name} {' '.join(map(str, extra))} exited {rc}; log "
+                               f"{log}:\n{tail}")
+        return wall, rss, out
+
+    # --- env stepping ---------------------------------------------------------------------
+    def env_stepping(self) -> dict:
+        a, out = self.args, self.tmp / "env.json"
+        if a.quick:
+            extra = ["--envs", "usar,navigation,pacman", "--sizes", "64", "--steps", "10",
+                     "--peer-steps", "2"]
+        else:
+            extra = ["--envs", "usar,usar10,navigation,pacman", "--sizes", "64,256,1024,4096",
+                     "--steps", "200", "--peer-steps", "20"]
+        wall, rss, _ = self.script("env_throughput.py", *extra, "--repeats", a.repeats,
+                                   "--json", out)
+        data = json.loads(out.read_text())
+        return {"command": f"python benchmarks/env_throughput.py {' '.join(extra)} "
+                           f"--repeats {a.repeats}",
+                "wall_s": wall, "peak_rss_mb": rss, **data}
+
+    # --- PPO ------------------------------------------------------------------------------
+    def ppo_plan(self):
+        """(network, impl, seeds, devices) rows, as ppo_throughput.py's own plan."""
+        if self.args.quick:
+            return [("objects", "torch", 1, 1), ("objects", "jax", 1, 1)]
+        plan = [("objects", "torch", 1, 1), ("objects", "jax", 1, 1), ("objects", "jax", 5, 1),
+                ("objects", "jax", 5, 2), ("objects", "jax", 5, 5)]
+        plan += [("authors_cnn", "torch", 1, 1), ("authors_cnn", "jax", 1, 1),
+                 ("authors_cnn", "jax", 2, 2)]
+        return plan
+
+    def ppo(self) -> dict:
+        a = self.args
+        updates = 1 if a.quick else a.repeats
+
+        def one(*extra, devices=1, log):
+            env = {}
+            if devices > 1:  # host devices exist only if XLA hears of them before it starts
+                env["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                    f" {HOST_DEVICES_FLAG}={devices}").strip()
+            _, rss, out = self.script("ppo_throughput.py", "--one", *extra, "--devices",
+                                      devices, env=env, log=log)
+            return json.loads(out.strip().splitlines()[-1])
+
+        peak = one("matmul", log="ppo_matmul.log")["flops_per_s"]
+        self.say(f"  float32 matmul peak {peak / 1e9:.0f} GFLOP/s")
+        rows, base = [], {}
+        for network, impl, seeds, devices in self.ppo_plan():
+            row = one(impl, "--network", network, "--seeds", seeds, "--updates", updates,
+                      devices=devices, log=f"ppo_{network}_{impl}_{seeds}s_{devices}d.log")
+            row["network"] = network
+            flops = row["flops_forward"] * row["flops_per_step_factor"] * row["steps_per_s"]
+            row["achieved_flops_per_s"] = flops
+            row["fraction_of_matmul_peak"] = flops / peak
+            if impl == "torch":
+                base[network] = row["steps_per_s"]
+            row["ratio_vs_torch"] = (row["steps_per_s"] / base[network]
+                                     if network in base else None)
+            rows.append(row)
+            self.say(f"  {network} {row['impl']} seeds {seeds} devices {devices}: "
+                     f"{row['steps_per_s']:,.0f} steps/s ({row['ratio_vs_torch'] or 0:.2f}x torch)")
+        return {"command": "python benchmarks/ppo_throughput.py --one IMPL --network NET "
+                           f"--seeds S --devices D --updates {updates} (one process per row)",
+                "timed_updates": updates, "matmul_peak": peak, "rows": rows}
+
+    # --- the ART pipeline -----------------------------------------------------------------
+    def art(self) -> dict:
+        a = self.args
+        envs_ = ["navigation"] if a.quick else ["navigation", "usar", "pacman"]
+        out = {}
+        for name in envs_:
+            path = self.tmp / f"art_{name}.json"
+            extra = ["--env", name, "--repeats", a.repeats, "--json", path]
+            if a.quick:
+                extra += ["--quick", "--methods", "no_advice,art", "--teachers", "untrained"]
+            wall, rss, _ = self.script("art_pipeline.py", *extra, log=f"art_{name}.log")
+            data = json.loads(path.read_text())
+            data["wall_s"], data["child_peak_rss_mb"] = wall, rss
+            out[name] = data
+            self.say(f"  {name}: {wall:.0f} s, peak RSS {data['peak_rss_mb']:.0f} MB")
+        return {"command": "python benchmarks/art_pipeline.py --env ENV "
+                           f"--repeats {a.repeats}" + (" --quick ..." if a.quick else ""),
+                "envs": out}
+
+    # --- Skiing -----------------------------------------------------------------------------
+    def skiing(self) -> dict:
+        a = self.args
+        if a.quick:
+            extra = ["--seeds", "1", "--envs", "2", "--steps", "20", "--workers", "1"]
+        else:
+            extra = ["--seeds", "2", "--envs", "8", "--steps", "500", "--workers", "1", "2"]
+        wall, rss, out = self.script("skiing_throughput.py", *extra, "--repeats", a.repeats)
+        rows = parse_skiing(out)
+        if not rows:
+            raise RuntimeError("skiing_throughput.py printed no table this suite can read")
+        header = next((ln.strip() for ln in out.splitlines() if ln.startswith("ALE Skiing")), "")
+        return {"command": f"python benchmarks/skiing_throughput.py {' '.join(extra)} "
+                           f"--repeats {a.repeats}",
+                "wall_s": wall, "peak_rss_mb": rss, "header": header, "rows": rows}
+
+    def run_all(self) -> dict:
+        parts = self.args.only.split(",") if self.args.only else list(PARTS)
+        result = {"suite": "benchmarks/suite.py", "quick": self.args.quick,
+                  "repeats": self.args.repeats, "machine": machine(self.args.note),
+                  "parts": {}, "errors": {}}
+        fns = {"env": self.env_stepping, "ppo": self.ppo, "art": self.art,
+               "skiing": self.skiing}
+        for part in parts:
+            self.say(f"[{part}]")
+            t0 = time.perf_counter()
+            try:
+                result["parts"][part] = fns[part]()
+            except Exception as e:  # one failing benchmark must not lose the others
+                result["errors"][part] = f"{type(e).__name__}: {e}"
+                self.say(f"  failed: {e}")
+            self.say(f"  [{part}: {time.perf_counter() - t0:.0f} s]")
+        result["machine"]["load_average_end"] = os.getloadavg()[0]
+        return result
+
+
+SKIING_ROW = re.compile(r"^\|\s*(\d+)\s*\|(.*)\|\s*$")
+
+
+def parse_skiing(text: str) -> list[dict]:
+    """The rows of skiing_throughput.py's Markdown table, by its header's column names."""
+    lines = text.splitlines()
+    head = next((i for i, ln in enumerate(lines) if ln.startswith("| workers")), None)
+    if head is None:
+        return []
+    names = [c.strip() for c in lines[head].strip().strip("|").split("|")]
+    rows = []
+    for ln in lines[head + 2:]:
+        if not SKIING_ROW.match(ln.strip()):
+            break
+        cells = [c.strip() for c in ln.strip().strip("|").split("|")]
+        rows.append({"cells": dict(zip(names, cells, strict=False)),
+                     "workers": int(cells[0]),
+                     "rollout_sps": _number(cells[1]) if len(cells) > 1 else None,
+                     "loop_sps": _number(cells[2]) if len(cells) > 2 else None,
+                     "overhead": _number(cells[3], percent=True) if len(cells) > 3 else None})
+    return rows
+
+
+def _number(cell: str, percent: bool = False):
+    m = re.search(r"[-+]?[\d,]*\.?\d+", cell)
+    if not m:
+        return None
+    value = float(m.group().replace(",", ""))
+    return value / 100 if percent else value
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run: tiny sizes, 1 repeat")
+    ap.add_argument("--repeats", type=int, help="timed repeats per measurement (default 3; "
+                                                "--quick: 1)")
+    ap.add_argument("--only", help=f"comma-separated parts of {','.join(PARTS)}")
+    ap.add_argument("--out", type=Path, default=BENCH / "suite.json")
+    ap.add_argument("--logs", help="folder for each benchmark's output (default: a temp dir)")
+    ap.add_argument("--note", default="", help="a line about the machine's state")
+    args = ap.parse_args(argv)
+    if args.repeats is None:
+        args.repeats = 1 if args.quick else 3
+    if not args.quick and args.repeats < 3:
+        ap.error("--repeats: at least 3 outside --quick (medians of 3 or more)")
+    if args.only and set(args.only.split(",")) - set(PARTS):
+        ap.error(f"--only: parts are {', '.join(PARTS)}")
+    t0 = time.perf_counter()
+    result = Suite(args).run_all()
+    result["wall_s"] = time.perf_counter() - t0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out} ({result['wall_s']:.0f} s"
+          + (f"; failed: {', '.join(result['errors'])}" if result["errors"] else "") + ")",
+          file=sys.stderr)
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,157 @@
+"""`make bench`: the suite's --quick smoke run and the generated section of RESULTS.md.
+
+Structure only: speeds are never asserted (the machine is shared and noisy)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks import results_section as rs
+from benchmarks import suite
+
+ROOT = Path(__file__).resolve().parents[2]
+HAND_WRITTEN = ("# Benchmark results\n\nIntro kept.\n\n## Environment stepping (issue 2)\n\n"
+                "Old analysis.\n")
+TARGETS = ("20x the torch peer", ">= 3x the torch peer", "80% of the matmul peak",
+           "50x the NumPy peer", "< 10% of an ART run", "compile < 30 s", "No recompilation")
+
+
+def fake_suite() -> dict:
+    """A suite result of every part, with made-up numbers, in the shapes the scripts write."""
+    env_rows = []
+    for n in (64, 1024):
+        env_rows += [{"impl": "numpy+gymnasium", "env": "usar", "num_envs": n, "steps_per_s": 2e4,
+                      "compile_s": 0.0},
+                     {"impl": "jax", "env": "usar", "num_envs": n, "steps_per_s": 1e6,
+                      "compile_s": 3.0},
+                     {"impl": "jumanji", "env": "PacMan-v1", "num_envs": n, "steps_per_s": 1e5,
+                      "compile_s": 2.0},
+                     {"impl": "jax", "env": "pacman", "num_envs": n, "steps_per_s": 3e5,
+                      "compile_s": 2.0}]
+    ppo = [{"impl": "torch 2.13.0+cpu", "network": net, "seeds": 1, "steps_per_s": 1e4,
+            "first_update_s": None, "fraction_of_matmul_peak": 0.03, "ratio_vs_torch": 1.0,
+            "peak_rss_mb": 600} for net in ("objects", "authors_cnn")]
+    ppo += [{"impl": "jax", "network": "objects", "seeds": 5, "devices": d, "steps_per_s": 1e5,
+             "first_update_s": 5.0, "fraction_of_matmul_peak": 0.3, "ratio_vs_torch": 10.0 + d,
+             "peak_rss_mb": 700} for d in (1, 2)]
+    ppo += [{"impl": "jax", "network": "authors_cnn", "seeds": 1, "devices": 1,
+             "steps_per_s": 900, "first_update_s": 18.0, "fraction_of_matmul_peak": 0.35,
+             "ratio_vs_torch": 0.9, "peak_rss_mb": 900}]
+
+    def method(name, adapting):
+        row = {"method": name, "teacher": "untrained", "init_compile_s": 2.0,
+               "first_chunk_compile_s": 8.0, "compile_total_s": 10.0,
+               "programs": {"p0": {"plan": "advise x1", "compile_s": 8.0}},
+               "recompiled": False, "max_traces": 1, "rechecked_chunks": 4,
+               "config": {"batch": 512, "teacher_steps": 20480, "adapt_iterations": 500,
+                          "teacher_batch": 512}}
+        if adapting:
+            row["split"] = {"fit_s": 1.0, "student_s": 0.5, "adapt_s": 10.0, "total_s": 11.5,
+                            "fit_fraction": 1 / 11.5, "adaptations": 1}
+            row["projection"] = {"fit_s": 1.0, "student_s": 30.0, "adapt_s": 10.0,
+                                 "total_s": 41.0, "fit_fraction": 1 / 41, "at_preset_scale": True}
+        return row
+
+    art = {e: {"teacher": "untrained", "updates": 5, "repeats": 3, "peak_rss_mb": 1000,
+               "wall_s": 100, "methods": [method("no_advice", False), method("art", True)]}
+           for e in ("navigation", "usar")}
+    ski = [{"workers": 1, "rollout_sps": 1949.0, "loop_sps": 2528.0, "overhead": 0.297,
+            "cells": {"speed-up vs 1 worker (rollout / loop)": "1.00x / 1.00x"}}]
+    return {"quick": False, "repeats": 3, "wall_s": 600,
+            "machine": suite.machine("shared with other work"),
+            "parts": {"env": {"command": "env", "rows": env_rows},
+                      "ppo": {"command": "ppo", "matmul_peak": 2.4e11, "timed_updates": 3,
+                              "rows": ppo},
+                      "art": {"command": "art", "envs": art},
+                      "skiing": {"command": "ski", "header": "ALE Skiing", "rows": ski}},
+            "errors": {}}
+
+
+def check_section(text: str, parts=("env", "ppo", "art", "skiing")) -> str:
+    assert text.count(rs.BEGIN) == 1 and text.count(rs.END) == 1
+    section = text.split(rs.BEGIN, 1)[1].split(rs.END, 1)[0]
+    assert "Machine: " in section and "### Issue 9 targets" in section
+    titles = {"env": "### Environment stepping", "ppo": "### PPO against the torch peer",
+              "art": "### The ART pipeline", "skiing": "### Skiing"}
+    for p in parts:
+        assert titles[p] in section
+    for line in section.splitlines():  # every table row has its header's number of cells
+        if line.startswith("|"):
+            assert line.endswith("|")
+    tables = [b for b in section.split("\n\n") if b.startswith("| ")]
+    for t in tables:
+        rows = t.splitlines()
+        assert rows[1].startswith("|---")
+        assert len({r.count("|") for r in rows}) == 1, t
+    return section
+
+
+@pytest.mark.timeout(60)
+def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
+    section = rs.render(fake_suite())
+    once = rs.update(HAND_WRITTEN, section)
+    assert once.index(rs.BEGIN) < once.index("## Environment stepping (issue 2)")
+    assert once.startswith("# Benchmark results\n\nIntro kept.\n\n")
+    assert "Old analysis." in once
+    body = check_section(once)
+    for target in TARGETS:
+        assert target in body
+    # 10x < 20x; 12.00x is the best 5-seed row; the fitting share holds.
+    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    assert "12.00x" in targets
+    assert "compact network, 5 seeds: >= 20x the torch peer | 12.00x" in targets
+    assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
+    assert "### Peak RSS" in body and "ART pipeline, usar (all its methods) | 1,000 MB" in body
+    quick = check_section(rs.update(HAND_WRITTEN, rs.render({**fake_suite(), "quick": True})))
+    assert "**yes**" not in quick and "**no**" not in quick and "n/a (--quick)" in quick
+    again = rs.update(once, rs.render({**fake_suite(), "wall_s": 1}))
+    assert again.count(rs.BEGIN) == 1 and "Old analysis." in again
+    assert again.replace("0.0 min", "X") != once  # the section itself was replaced
+
+
+@pytest.mark.timeout(60)
+def test_missing_parts_and_errors_are_reported_not_fatal():
+    s = fake_suite()
+    del s["parts"]["ppo"], s["parts"]["skiing"]
+    s["errors"] = {"skiing": "RuntimeError: no table"}
+    body = check_section(rs.update(HAND_WRITTEN, rs.render(s)), parts=("env", "art"))
+    assert "### PPO against" not in body
+    assert "failed in this run" in body and "skiing: RuntimeError" in body
+
+
+@pytest.mark.timeout(60)
+def test_skiing_table_is_parsed_from_the_scripts_output():
+    out = ("\nALE Skiing, 2 seeds\n\n| workers | jitted rollout (agent steps/s) | Python loop "
+           "| callback overhead | speed-up |\n|---|---|---|---|---|\n"
+           "| 1 | 1,949 | 2,528 | +29.7% | 1.00x / 1.00x |\n| 2 | 2,893 | 3,915 | -3.5% | x |\n")
+    rows = suite.parse_skiing(out)
+    assert [r["workers"] for r in rows] == [1, 2]
+    assert rows[0]["rollout_sps"] == 1949 and rows[0]["loop_sps"] == 2528
+    assert rows[0]["overhead"] == pytest.approx(0.297) and rows[1]["overhead"] == -0.035
+    assert suite.parse_skiing("no table here") == []
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_quick_suite_writes_json_and_a_well_formed_section(tmp_path):
+    out, results = tmp_path / "suite.json", tmp_path / "RESULTS.md"
+    results.write_text(HAND_WRITTEN)
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "suite.py"), "--quick",
+                    "--out", str(out), "--logs", str(tmp_path / "logs")],
+                   check=True, cwd=ROOT, timeout=880)
+    data = json.loads(out.read_text())
+    assert data["quick"] and data["machine"]["cores"] and data["machine"]["versions"]["jax"]
+    ok = [p for p in suite.PARTS if p not in data["errors"]]
+    assert {"env", "ppo", "art"} <= set(ok), data["errors"]
+    art = data["parts"]["art"]["envs"]["navigation"]
+    assert {m["method"] for m in art["methods"]} == {"no_advice", "art"}
+    for m in art["methods"]:
+        assert m["max_traces"] == 1 and m["rechecked_chunks"] >= 1
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "results_section.py"),
+                    "--suite", str(out), "--results", str(results)], check=True, cwd=ROOT)
+    text = results.read_text()
+    check_section(text, parts=ok)
+    assert "Old analysis." in text and "--quick" in text
