@@ -101,6 +101,7 @@ class Suite:
         self.tmp = Path(tempfile.mkdtemp(prefix="artjax-bench-"))
         self.logs = Path(args.logs) if args.logs else self.tmp
         self.logs.mkdir(parents=True, exist_ok=True)
+        self.errors: dict[str, str] = {}
         self.env = {"PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
     def say(self, msg: str) -> None:
@@ -187,7 +188,12 @@ class Suite:
             extra = ["--env", name, "--repeats", a.repeats, "--json", path]
             if a.quick:
                 extra += ["--quick", "--methods", "no_advice,art", "--teachers", "untrained"]
-            wall, rss, _ = self.script("art_pipeline.py", *extra, log=f"art_{name}.log")
+            try:
+                wall, rss, _ = self.script("art_pipeline.py", *extra, log=f"art_{name}.log")
+            except RuntimeError as e:  # the other envs still run
+                self.errors[f"art/{name}"] = str(e)
+                self.say(f"  {name} failed: {e}")
+                continue
             data = json.loads(path.read_text())
             data["wall_s"], data["child_peak_rss_mb"] = wall, rss
             out[name] = data
@@ -216,7 +222,7 @@ class Suite:
         parts = self.args.only.split(",") if self.args.only else list(PARTS)
         result = {"suite": "benchmarks/suite.py", "quick": self.args.quick,
                   "repeats": self.args.repeats, "machine": machine(self.args.note),
-                  "parts": {}, "errors": {}}
+                  "parts": {}, "errors": self.errors}
         fns = {"env": self.env_stepping, "ppo": self.ppo, "art": self.art,
                "skiing": self.skiing}
         for part in parts:
