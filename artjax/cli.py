@@ -31,7 +31,9 @@ ALIASES = {"fig7": "fig6", "fig4": "fig3"}  # parts drawn by another part's runs
 # Student and teacher budgets per env (teacher 0: the preset's). Pacman's cpu budget is the
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
-    "cpu": {"episodes": 200, "seeds": 5, "navigation_steps": 300_000,
+    # `devices`: the seeds of a run split over this many (host) devices; 2 uses both cores.
+    "cpu": {"episodes": 200, "reference_episodes": 100, "seeds": 5, "devices": 2,
+            "navigation_steps": 300_000,
             "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
             "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
             "skiing_steps": 300_000, "skiing_teacher_steps": 500_000,
@@ -43,9 +45,13 @@ SCALES = {
             # USAR 10 rubble's (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from
             # 100k) scaled to 500k steps and 20 members: advice to 0 at 400k, one
             # adaptation (at 106k) of TTI 40.
+            # USAR's adaptations (TTI 150 x 8192 steps, 3 rounds) scaled as its student
+            # budget (1.5M of the paper's 7M): TTI 50. Skiing steps emulators on the host,
+            # whose pool serves one device.
             "overrides": {"skiing": {"advice.burn_in": 30_000, "advice.adr": 0.999991,
                                      "advice.cutoff": 250_000, "adapt.start": 30_000,
-                                     "adapt.iterations": 25},
+                                     "adapt.iterations": 25, "devices": 1},
+                          "usar": {"adapt.iterations": 50},
                           "usar10": {"advice.ads": 1.25e-6, "advice.cutoff": 400_000,
                                      "adapt.window": 10_000, "adapt.iterations": 40}}},
     "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
@@ -115,7 +121,8 @@ def cmd_reproduce(args) -> int:
         t_part = time.perf_counter()
         if part == "teachers":
             print("[teachers] the authors' shipped policies in our environments")
-            reference.run(out, episodes=scale["episodes"], log=lambda s: print(s, flush=True))
+            reference.run(out, episodes=scale.get("reference_episodes", scale["episodes"]),
+                          log=lambda s: print(s, flush=True))
             print(f"[teachers] wrote {out / 'authors_teachers.md'}")
         elif part == "table_d":
             from artjax import table_d
@@ -180,7 +187,7 @@ def _scaled_base(env: str, scale: dict, where: Path):
 
     base = replace(C.preset(env), seeds=scale["seeds"], total_steps=scale[f"{env}_steps"],
                    chunk_updates=5, teacher_steps=scale.get(f"{env}_teacher_steps", 0),
-                   out=str(where))
+                   devices=scale.get("devices", 1), out=str(where))
     if env in scale.get("overrides", {}):
         base = C.override(base, scale["overrides"][env])
     return base
@@ -443,6 +450,16 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _flag(argv: list[str], name: str) -> str | None:
+    """The value of `name VALUE` or `name=VALUE` in argv, if there."""
+    for i, a in enumerate(argv):
+        if a == name and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+    return None
+
+
 def _devices_asked(argv: list[str]) -> int:
     """`--devices N` (or a resumed run's `devices`), read before JAX starts: on the CPU the
     host devices must be requested before its backend exists."""
@@ -465,6 +482,9 @@ def _devices_asked(argv: list[str]) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     devices = _devices_asked(argv)
+    if argv and argv[0] == "reproduce":  # the scale's devices
+        scale = _flag(argv, "--scale") or "cpu"
+        devices = SCALES.get(scale, {}).get("devices", 1)
     if devices > 1:
         from artjax import parallel
 

@@ -40,8 +40,9 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
     for m in methods:
         cfg = method_config(base, m, out)
         run_dir = Path(cfg.out)
-        _check_same_config(cfg, run_dir)
-        if teachers.is_complete(run_dir):
+        done = teachers.is_complete(run_dir)
+        _check_same_config(cfg, run_dir, finished=done)
+        if done:
             log(f"[{m}] finished earlier: {run_dir}")
             continue
         resume = (run_dir / "config.json").exists()
@@ -51,8 +52,10 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
         runner.run(cfg, resume=resume, log=log)
 
 
-def _check_same_config(cfg, run_dir: Path) -> None:
-    """A run directory from a different config is never reused or resumed by mistake."""
+def _check_same_config(cfg, run_dir: Path, finished: bool = False) -> None:
+    """A run directory from a different config is never reused or resumed by mistake. A
+    finished run is reused whatever its `devices` (they change no result; resuming a stopped
+    run needs its own, as its checkpoint holds the padded seeds)."""
     from artjax import runner
 
     path = run_dir / "config.json"
@@ -60,8 +63,8 @@ def _check_same_config(cfg, run_dir: Path) -> None:
         return
     old = config_lib.to_dict(config_lib.load(path))
     new = config_lib.to_dict(cfg)
-    for name in ("teacher", "ideal_teacher"):  # resolved by the run itself
-        old.pop(name, None), new.pop(name, None)
+    for name in ("teacher", "ideal_teacher") + (("devices",) if finished else ()):
+        old.pop(name, None), new.pop(name, None)  # resolved by the run itself, or no matter
     if old != new:
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         raise runner.RunError(

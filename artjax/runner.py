@@ -159,11 +159,11 @@ class Checkpoints:
 class Progress:
     """One updating line: env steps, steps/s, mean return, ETA."""
 
-    def __init__(self, total_steps: int, stream=sys.stderr):
+    def __init__(self, total_steps: int, stream=None):
         self.total = total_steps
-        self.stream = stream
+        self.stream = sys.stderr if stream is None else stream  # the current one, not import's
         self.t0 = time.perf_counter()
-        self.tty = stream.isatty()
+        self.tty = self.stream.isatty()
 
     def show(self, steps: int, done_at_start: int, ret: float | None, final: bool = False):
         elapsed = time.perf_counter() - self.t0
