@@ -272,7 +272,11 @@ def cmd_train(args) -> int:
         raise SystemExit(f"artjax train: {e}") from None
     except KeyboardInterrupt:
         return 130
-    print(f"done: {cfg.out}/metrics.jsonl, checkpoints in {cfg.out}/checkpoints", flush=True)
+    import jax
+
+    if jax.process_index() == 0:
+        print(f"done: {cfg.out}/metrics.jsonl, checkpoints in {cfg.out}/checkpoints",
+              flush=True)
     return 0
 
 
@@ -416,6 +420,13 @@ def build_parser() -> argparse.ArgumentParser:
     from artjax.config import RunConfig
 
     _config_flags(tp, RunConfig)
+    mp = tp.add_argument_group(
+        "several processes (hosts)", "each trains its share of the seeds on its own devices "
+        "and writes its own files; process 0 merges metrics.jsonl at the end. Default: the "
+        "environment variables " + ", ".join(ENV_DISTRIBUTED))
+    mp.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    mp.add_argument("--num-processes", type=int, metavar="N")
+    mp.add_argument("--process-id", type=int, metavar="I")
     tp.set_defaults(func=cmd_train)
     cp = sub.add_parser("compare", help="run several methods and write figures and results.md")
     cp.add_argument("--methods", default="art,non_adaptive,ideal,no_advice")
@@ -448,6 +459,28 @@ def build_parser() -> argparse.ArgumentParser:
     ep = sub.add_parser("envs", help="list environments and tasks")
     ep.set_defaults(func=cmd_envs)
     return ap
+
+
+ENV_DISTRIBUTED = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+
+
+def _join_processes(argv: list[str]) -> None:
+    """`train --coordinator/--num-processes/--process-id` (or the JAX_* variables): join
+    the other processes before JAX does anything else."""
+    from artjax import parallel
+
+    def num(name):
+        v = _flag(argv, name)
+        try:
+            return None if v is None else int(v)
+        except ValueError:
+            raise SystemExit(f"artjax train: {name} must be an integer, got {v!r}") from None
+
+    try:
+        parallel.init_distributed(_flag(argv, "--coordinator"), num("--num-processes"),
+                                  num("--process-id"))
+    except ValueError as e:
+        raise SystemExit(f"artjax train: {e}") from None
 
 
 def _flag(argv: list[str], name: str) -> str | None:
@@ -489,6 +522,8 @@ def main(argv=None) -> int:
         from artjax import parallel
 
         parallel.configure_host_devices(devices)
+    if argv and argv[0] == "train":
+        _join_processes(argv)
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -34,8 +34,8 @@ def configure_host_devices(n: int) -> None:
 
 
 def check_devices(n: int) -> list:
-    """The first `n` devices, or a clear error saying how to get them."""
-    have = jax.devices()
+    """The first `n` of this process's devices, or a clear error saying how to get them."""
+    have = jax.local_devices()
     if n > len(have):
         hint = (f"on the CPU start with XLA_FLAGS={FLAG}={n} (the CLI's --devices does it)"
                 if have[0].platform == "cpu" else "use fewer devices")
@@ -84,3 +84,72 @@ def pad(tree, total: int):
 def trim(tree, n: int):
     """The first `n` entries of every leaf's leading axis (the real seeds)."""
     return jax.tree.map(lambda x: x[:n], tree)
+
+
+# --- several processes (hosts) -------------------------------------------------------------
+# Seeds never interact, so hosts need no collectives in the training loop: each process
+# trains its own slice of the members on its local devices (sharded as above) and writes its
+# own files; `jax.distributed` gives the processes their identity and a barrier, after which
+# process 0 merges the metric files. A slow host therefore never stalls a fast one mid-run.
+ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+
+
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None) -> bool:
+    """Join a multi-process run through `jax.distributed.initialize`, configured by the
+    arguments or else the environment variables JAX_COORDINATOR_ADDRESS (host:port of
+    process 0), JAX_NUM_PROCESSES and JAX_PROCESS_ID. Nothing set (or one process): a
+    no-op, returns False. Call before any other JAX work."""
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or None
+    if num_processes is None and os.environ.get("JAX_NUM_PROCESSES"):
+        num_processes = int(os.environ["JAX_NUM_PROCESSES"])
+    if process_id is None and os.environ.get("JAX_PROCESS_ID"):
+        process_id = int(os.environ["JAX_PROCESS_ID"])
+    if coordinator is None and num_processes in (None, 1):
+        return False
+    missing = [n for n, v in zip(("--coordinator (JAX_COORDINATOR_ADDRESS)",
+                                  "--num-processes (JAX_NUM_PROCESSES)",
+                                  "--process-id (JAX_PROCESS_ID)"),
+                                 (coordinator, num_processes, process_id), strict=True)
+               if v is None]
+    if missing:
+        raise ValueError(f"a multi-process run needs {', '.join(missing)}; give all three")
+    if not 0 <= process_id < num_processes:
+        raise ValueError(f"--process-id: {process_id} must be in [0, {num_processes})")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id)
+    return True
+
+
+def processes() -> tuple[int, int]:
+    """(this process's index, the number of processes)."""
+    return jax.process_index(), jax.process_count()
+
+
+def member_slice(members: int, devices: int, layout: tuple[int, int] | None = None):
+    """`(start, size)`: the members (of `members`, padded at the end) that this process
+    trains: an equal share per process, a multiple of its `devices`. One process: all of
+    them, padded to the devices."""
+    index, count = layout or processes()
+    size = padded_seeds(-(-members // count), devices)
+    return index * size, size
+
+
+BARRIER_TIMEOUT_S = 7 * 24 * 3600
+
+
+def barrier(name: str, timeout_s: int = BARRIER_TIMEOUT_S) -> None:
+    """Wait until every process gets here (a no-op for one process). Processes finish
+    their shares minutes apart, so this waits on the coordination service (no device
+    collective, whose set-up times out after 30 s)."""
+    if jax.process_count() <= 1:
+        return
+    from jax._src import distributed
+
+    client = getattr(distributed.global_state, "client", None)
+    if client is not None and hasattr(client, "wait_at_barrier"):
+        client.wait_at_barrier(name, timeout_in_ms=timeout_s * 1000)
+    else:  # another JAX: the public barrier (a device collective)
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)

@@ -45,26 +45,29 @@ class NonFiniteLoss(RunError):
     pass
 
 
-def seed_keys(cfg: config_lib.RunConfig) -> jax.Array:
-    """One raw PRNG key per member (`cfg.members`): seed `cfg.seed + i` for i in
-    range(cfg.seeds), once per task of a sweep (a sweep member's key is that of the same
-    seed trained alone, so it ends with that run's result), then the padding members that
-    make the count a multiple of `cfg.devices` (computed, never reported;
-    `artjax.parallel`)."""
+def seed_keys(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> jax.Array:
+    """One raw PRNG key per member (`cfg.members`) that process `layout = (index, count)`
+    trains: seed `cfg.seed + i` for i in range(cfg.seeds), once per task of a sweep (a
+    sweep member's key is that of the same seed trained alone, so it ends with that run's
+    result), then the padding members that make each process's share a multiple of
+    `cfg.devices` (computed, never reported; `artjax.parallel`)."""
     seeds = [s for _, s in cfg.members]
-    n = parallel.padded_seeds(len(seeds), cfg.devices)
-    seeds += [cfg.seed + cfg.seeds + i for i in range(n - len(seeds))]
-    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    start, size = parallel.member_slice(len(seeds), cfg.devices, layout)
+    total = size * layout[1]
+    seeds += [cfg.seed + cfg.seeds + i for i in range(total - len(seeds))]
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds[start:start + size]])
 
 
-def member_params(env, cfg: config_lib.RunConfig):
-    """A sweep's env params stacked per member (padded as `seed_keys`), or None for a run
-    of one task (its params are then a constant of the compiled program)."""
+def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)):
+    """A sweep's env params stacked per member (padded and sliced as `seed_keys`), or None
+    for a run of one task (its params are then a constant of the compiled program)."""
     if not cfg.sweep_tasks:
         return None
+    start, size = parallel.member_slice(len(cfg.members), cfg.devices, layout)
     params = [env.task(t) for t, _ in cfg.members]
     stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *params)
-    return parallel.pad(stacked, parallel.padded_seeds(len(params), cfg.devices))
+    padded = parallel.pad(stacked, size * layout[1])
+    return jax.tree.map(lambda x: x[start:start + size], padded)
 
 
 def over_members(fn, env_params, sweep_params, devices: int):
@@ -80,13 +83,17 @@ def over_members(fn, env_params, sweep_params, devices: int):
 class Checkpoints:
     """Orbax checkpoints of the vmapped train state under `run_dir/checkpoints`."""
 
-    def __init__(self, run_dir: Path, keep: int = 2):
+    def __init__(self, run_dir: Path, keep: int = 2, sub: str = ""):
         import orbax.checkpoint as ocp
 
-        self.dir = (run_dir / "checkpoints").resolve()
+        self.dir = (Path(run_dir) / "checkpoints" / sub).resolve()
         self.keep = keep
         self._ocp = ocp
-        self._ckpt = ocp.StandardCheckpointer()
+        # In a multi-process run each process writes its own checkpoints of its own members
+        # as a plain `.npz` of host arrays (`_save_local`): orbax's multi-host saving writes
+        # host arrays from process 0 alone and expects every process in every save.
+        self._local = jax.process_count() > 1
+        self._ckpt = None if self._local else ocp.StandardCheckpointer()
 
     def latest(self) -> Path | None:
         pointer = self.dir / "LATEST"
@@ -106,8 +113,11 @@ class Checkpoints:
         path = self.dir / f"chunk_{chunk:06d}"
         if path.exists():
             shutil.rmtree(path)
-        self._ckpt.save(path, state)
-        self._ckpt.wait_until_finished()
+        if self._local:
+            _save_local(path, state)
+        else:
+            self._ckpt.save(path, state)
+            self._ckpt.wait_until_finished()
         if host is not None:
             host_lib.save(self.host_path(path), host)
         tmp = self.dir / "LATEST.tmp"
@@ -147,6 +157,8 @@ class Checkpoints:
         if path is None:
             raise RunError(f"no checkpoint in {self.dir}: nothing to resume; start a new run")
         try:
+            if (path / LOCAL_FILE).exists():  # written by one process of several
+                return _restore_local(path, abstract_state)
             return self._ckpt.restore(path, abstract_state)
         except Exception as e:  # orbax raises several types for missing/corrupt/mismatched
             raise RunError(
@@ -154,6 +166,35 @@ class Checkpoints:
                 f"{str(e).splitlines()[0][:200]}); it is corrupt or was written by a different "
                 "config. Delete it to fall back to an older one, or start a new run."
             ) from None
+
+
+LOCAL_FILE = "state.npz"
+
+
+def _save_local(path: Path, state) -> None:
+    """`state` as `path/state.npz`, one array per leaf named by its key path (written to a
+    temporary folder, then renamed: a crash never leaves half a checkpoint)."""
+    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state))[0]
+    tmp = path.with_name(path.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    with open(tmp / LOCAL_FILE, "wb") as f:
+        np.savez(f, **{jax.tree_util.keystr(k): np.asarray(v) for k, v in leaves})
+    os.replace(tmp, path)
+
+
+def _restore_local(path: Path, abstract_state):
+    """The state of `path/state.npz`, checked leaf by leaf against `abstract_state`."""
+    with np.load(path / LOCAL_FILE) as data:
+        def leaf(key, want):
+            name = jax.tree_util.keystr(key)
+            got = data[name]
+            if got.shape != tuple(want.shape) or got.dtype != want.dtype:
+                raise ValueError(f"{name}: {got.dtype}{list(got.shape)} saved, "
+                                 f"{want.dtype}{list(want.shape)} expected")
+            return got
+
+        return jax.tree_util.tree_map_with_path(leaf, abstract_state)
 
 
 class Progress:
@@ -178,12 +219,52 @@ class Progress:
         print(line, end=end, file=self.stream, flush=True)
 
 
-def _labels(cfg: config_lib.RunConfig) -> list[dict]:
-    """Each member's identity in the metric rows: `{"seed": s}`, in a sweep also
-    `{"task": t}`."""
+def _labels(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> list[dict]:
+    """The identity in the metric rows of each real member that process `layout` trains:
+    `{"seed": s}`, in a sweep also `{"task": t}`."""
+    start, size = parallel.member_slice(len(cfg.members), cfg.devices, layout)
+    mine = cfg.members[start:start + size]
     if not cfg.sweep_tasks:
-        return [{"seed": s} for _, s in cfg.members]
-    return [{"seed": s, "task": t} for t, s in cfg.members]
+        return [{"seed": s} for _, s in mine]
+    return [{"seed": s, "task": t} for t, s in mine]
+
+
+class RunFiles:
+    """Where process `index` of `count` keeps its part of a run: one process uses
+    `metrics.jsonl`, `timing.json` and `checkpoints/`; with several, process P writes
+    `metrics.process-P.jsonl`, `timing.process-P.json` and `checkpoints/process-P/`, and
+    process 0 merges the metric files into `metrics.jsonl` when all have finished
+    (`processes.json` records the count)."""
+
+    def __init__(self, run_dir: Path, layout: tuple[int, int] = (0, 1)):
+        self.run_dir = Path(run_dir)
+        self.index, self.count = layout
+        tag = f".process-{self.index}" if self.count > 1 else ""
+        self.metrics = self.run_dir / f"metrics{tag}.jsonl"
+        self.timing = self.run_dir / f"timing{tag}.json"
+        self.checkpoint_sub = f"process-{self.index}" if self.count > 1 else ""
+
+    @staticmethod
+    def process_count(run_dir: Path) -> int:
+        """The number of processes that trained `run_dir` (1 unless it says otherwise)."""
+        path = Path(run_dir) / "processes.json"
+        return int(json.loads(path.read_text())["count"]) if path.exists() else 1
+
+    def merge_metrics(self) -> Path:
+        """Process 0: the processes' metric files as one `metrics.jsonl`, rows in the
+        order a single process writes them (per update, the members in order)."""
+        by_update: dict[int, list[str]] = {}
+        for p in range(self.count):
+            with open(self.run_dir / f"metrics.process-{p}.jsonl") as f:
+                for line in f:
+                    if line.strip():
+                        by_update.setdefault(json.loads(line)["update"], []).append(line)
+        out = self.run_dir / "metrics.jsonl"
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text("".join(line if line.endswith("\n") else line + "\n"
+                               for u in sorted(by_update) for line in by_update[u]))
+        os.replace(tmp, out)
+        return out
 
 
 def _name(label: dict) -> str:
@@ -216,17 +297,27 @@ def _check_finite(metrics: dict, labels: list[dict], first_update: int) -> None:
         )
 
 
-def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bool = True):
+def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bool = True,
+        local: bool = False):
     """Train `cfg` (validated first) in its run directory; resume if asked.
 
-    Returns `(state, run_dir)`. Raises RunError for bad run directories and checkpoints.
+    In a multi-process run (`artjax.parallel.init_distributed`) every process calls this
+    with the same `cfg` and trains its slice of the members (`RunFiles`); the state returned
+    is that slice's. `local=True` trains all members here whatever the processes (a teacher
+    trained on the way). Returns `(state, run_dir)`. Raises RunError for bad run
+    directories and checkpoints.
     """
     import envs
 
     config_lib.validate(cfg)
+    layout = (0, 1) if local else parallel.processes()
     run_dir = Path(cfg.out)
+    files = RunFiles(run_dir, layout)
     cfg_path = run_dir / "config.json"
-    metrics_path = run_dir / "metrics.jsonl"
+    metrics_path = files.metrics
+    if layout[1] > len(cfg.members):
+        raise RunError(f"{layout[1]} processes for {len(cfg.members)} members (seeds x "
+                       "tasks): give every process at least one, or use fewer processes")
     if resume:
         if not cfg_path.exists():
             raise RunError(f"--resume {run_dir}: no config.json there; is it a run directory?")
@@ -237,7 +328,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         )
     from artjax import teachers
 
-    teacher = teachers.resolve(cfg, log=log)
+    teacher = teachers.resolve(cfg, log=log, train=layout[1] == 1)
     if teacher is not None and not teachers.teacher_dir_of(cfg):
         # config.json names the teacher used
         field = "ideal_teacher" if cfg.method == "ideal" else "teacher"
@@ -249,18 +340,21 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     except config_lib.ConfigError as e:
         raise RunError(f"method {cfg.method}: {e}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
+    if not resume and layout[0] == 0:
         config_lib.save(cfg, cfg_path)
+        if layout[1] > 1:
+            (run_dir / "processes.json").write_text(json.dumps({"count": layout[1]}) + "\n")
 
-    labels = _labels(cfg)
+    labels = _labels(cfg, layout)
     devices = cfg.devices
     try:
         parallel.check_devices(devices)
     except ValueError as e:
         raise RunError(str(e)) from None
-    if devices > 1 and hasattr(env, "host_state"):
-        raise RunError(f"devices: {cfg.env} steps host emulators; run it on one device")
-    sweep_params = parallel.shard(member_params(env, cfg), devices)
+    if (devices > 1 or layout[1] > 1) and hasattr(env, "host_state"):
+        raise RunError(f"devices: {cfg.env} steps host emulators; run it on one device "
+                       "in one process")
+    sweep_params = parallel.shard(member_params(env, cfg, layout), devices)
     init = over_members(trainer.init, env_params, sweep_params, devices)
     # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a
     # few: advising, adapting, after the cut-off). No buffer donation: on Ctrl-C the last
@@ -273,10 +367,10 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 lambda s, p: trainer.run_chunk(s, p, plan), env_params, sweep_params, devices)
         return compiled[plan](state)
 
-    ckpts = Checkpoints(run_dir)
-    timing = Timing(run_dir / "timing.json", resume)
+    ckpts = Checkpoints(run_dir, sub=files.checkpoint_sub)
+    timing = Timing(files.timing, resume)
 
-    keys = parallel.shard(seed_keys(cfg), devices)
+    keys = parallel.shard(seed_keys(cfg, layout), devices)
     if resume:
         abstract = jax.eval_shape(init, keys)
         host = host_lib.HostState.of(env, abstract)
@@ -339,6 +433,11 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
             f"--resume {run_dir}")
         raise
+    if layout[1] > 1:  # every process has written its rows; process 0 merges them
+        parallel.barrier(f"artjax-run-{run_dir}-done")
+        if layout[0] == 0:
+            files.merge_metrics()
+        parallel.barrier(f"artjax-run-{run_dir}-merged")
     return state, run_dir
 
 
@@ -413,11 +512,18 @@ def load_run(run_dir: str | Path, host_state: bool = False):
     teacher = (teachers.load_teacher(teachers.teacher_dir_of(cfg))
                if cfg.method in teachers.ADVISING else None)
     trainer = make_train(env, cfg, teacher)
-    init = over_members(trainer.init, env_params, member_params(env, cfg), 1)
-    abstract = jax.eval_shape(init, seed_keys(cfg))
-    ckpts = Checkpoints(run_dir)
-    state = ckpts.restore(abstract)
-    host = host_lib.HostState.of(env, abstract) if host_state else None
-    if host is not None:
-        state = ckpts.restore_host(host, state)
+    count = RunFiles.process_count(run_dir)
+    parts = []
+    for index in range(count):  # a multi-process run: every process's slice, in order
+        layout = (index, count)
+        init = over_members(trainer.init, env_params, member_params(env, cfg, layout), 1)
+        abstract = jax.eval_shape(init, seed_keys(cfg, layout))
+        ckpts = Checkpoints(run_dir, sub=RunFiles(run_dir, layout).checkpoint_sub)
+        state = ckpts.restore(abstract)
+        host = host_lib.HostState.of(env, abstract) if host_state else None
+        if host is not None:
+            state = ckpts.restore_host(host, state)
+        parts.append(state)
+    if count > 1:
+        state = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
     return cfg, trainer, env, state

@@ -51,16 +51,22 @@ def teacher_hash(cfg) -> str:
 
 
 def is_complete(run_dir: str | Path) -> bool:
-    """A finished run: its latest checkpoint is its last chunk."""
-    from artjax.runner import Checkpoints
+    """A finished run: its latest checkpoint is its last chunk (every process's, for a
+    multi-process run, whose metric files are merged)."""
+    from artjax.runner import Checkpoints, RunFiles
 
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
         return False
     cfg = config_lib.load(cfg_path)
-    latest = Checkpoints(run_dir).latest()
-    return latest is not None and latest.name == f"chunk_{cfg.num_chunks:06d}"
+    count = RunFiles.process_count(run_dir)
+    for index in range(count):
+        sub = RunFiles(run_dir, (index, count)).checkpoint_sub
+        latest = Checkpoints(run_dir, sub=sub).latest()
+        if latest is None or latest.name != f"chunk_{cfg.num_chunks:06d}":
+            return False
+    return count == 1 or (run_dir / "metrics.jsonl").exists()
 
 
 def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None,
@@ -76,7 +82,7 @@ def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None
     started = (run_dir / "config.json").exists()
     log(f"teacher {env}/{task}: {'resuming' if started else 'training'} {run_dir} "
         f"({cfg.total_steps:,} steps)")
-    runner.run(cfg, resume=started)
+    runner.run(cfg, resume=started, local=True)
     return run_dir
 
 
@@ -105,9 +111,11 @@ def teacher_task(cfg) -> str:
     return cfg.task if cfg.method == "ideal" else cfg.teacher_task
 
 
-def resolve(cfg, log=print) -> Teacher | None:
+def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
     """The teacher `cfg.method` needs (None for methods without one): `cfg.teacher` (for
-    `ideal`: `cfg.ideal_teacher`) if given, else the store's, trained first if missing."""
+    `ideal`: `cfg.ideal_teacher`) if given, else the store's, trained first if missing
+    (unless `train` is False: the processes of a multi-process run must not race to train
+    one teacher, so it must exist before they start)."""
     from artjax import runner
 
     if cfg.method not in ADVISING:
@@ -124,4 +132,14 @@ def resolve(cfg, log=print) -> Teacher | None:
                 f"{flag} {given}: {what} {task!r}; this one was trained on {teacher.task!r}"
             )
         return teacher
+    if not train:
+        store = teacher_config(cfg.env, task, cfg.teacher_steps)
+        if not is_complete(store.out):
+            raise runner.RunError(
+                f"teacher {cfg.env}/{task} is not in the store ({store.out}) and the "
+                "processes of a multi-process run do not train it; train it first with "
+                f"`artjax teacher --env {cfg.env} --task {task}"
+                + (f" --total-steps {cfg.teacher_steps}`" if cfg.teacher_steps else "`")
+                + ", or give --teacher")
+        return load_teacher(store.out)
     return load_teacher(ensure_teacher(cfg.env, task, cfg.teacher_steps, log=log))
