@@ -117,31 +117,38 @@ class Worker:
             self.v["reward"][slot] = 0.0
 
     def step(self) -> None:
+        """Step the active slots: the rows are read into Python lists once (iterating numpy
+        scalars per frame cost about 5% of the emulation)."""
         v = self.v
-        num_actions = len(self.actions) if self.actions else 0
-        for slot in self._mine():
-            s = int(slot)
+        actions = self.actions or []
+        num_actions = len(actions)
+        mine = self._mine()
+        rows = v["frame_actions"][mine].tolist()
+        resets = v["reset"][mine].tolist()
+        ram, reward, steps = v["ram"], v["reward"], v["steps"]
+        for s, row, reset in zip(mine.tolist(), rows, resets):
             ale = self.emulators.get(s)
             if ale is None:
                 raise RuntimeError(f"emulator slot {s} was never allocated on this worker")
-            fault = self.faults.get(s)
-            if fault is not None:
-                self._fault(s, fault)
-            if v["reset"][s]:
+            if self.faults:
+                fault = self.faults.get(s)
+                if fault is not None:
+                    self._fault(s, fault)
+            if reset:
                 ale.restoreState(self.start_state)
             total = 0
-            for a in v["frame_actions"][s]:
+            for a in row:
                 if a < 0:
                     break
                 if a >= num_actions:
                     raise ValueError(
-                        f"emulator slot {s}: action {int(a)} out of range (Skiing has "
+                        f"emulator slot {s}: action {a} out of range (Skiing has "
                         f"{num_actions} actions: NOOP, RIGHT, LEFT)"
                     )
-                total += ale.act(self.actions[a])
-            ale.getRAM(v["ram"][s])
-            v["reward"][s] = total
-            v["steps"][s] += 1
+                total += ale.act(actions[a])
+            ale.getRAM(ram[s])
+            reward[s] = total
+            steps[s] += 1
 
     def _fault(self, slot: int, kind: str) -> None:
         """Test hook: fail the way a broken emulator would."""

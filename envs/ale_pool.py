@@ -57,6 +57,8 @@ from __future__ import annotations
 
 import itertools
 import os
+import pickle
+import select
 import subprocess
 import sys
 import threading
@@ -77,6 +79,7 @@ ATARI_EXTRA_HINT = "pip install 'artjax[atari]'"  # the extra that ships ale-py 
 
 _POOLS: weakref.WeakValueDictionary[int, AlePool] = weakref.WeakValueDictionary()
 _HANDLES = itertools.count(1)
+_STEP_MSG = pickle.dumps(("step",))  # pickled once: the command every host step sends
 
 
 class AlePoolError(RuntimeError):
@@ -166,6 +169,8 @@ class AlePool:
         self._v: dict[str, np.ndarray] | None = None
         self._closed_because: str | None = None
         self._finalizer = None
+        self._pollers: dict[tuple[int, ...], select.poll] = {}
+        self._checked: tuple[bytes, list[int]] | None = None  # last slot set validated
         _POOLS[self.handle] = self
 
     # --- life cycle --------------------------------------------------------------------
@@ -230,9 +235,13 @@ class AlePool:
     # --- worker protocol ---------------------------------------------------------------
     def _send(self, worker: int, msg) -> None:
         try:
-            self._conns[2 * worker].send(msg)
+            if msg is _STEP_MSG:
+                self._conns[2 * worker].send_bytes(msg)
+            else:
+                self._conns[2 * worker].send(msg)
         except OSError as e:
-            self._fail(worker, f"{msg[0]}", f"its command pipe is broken ({e})")
+            name = "step" if msg is _STEP_MSG else msg[0]
+            self._fail(worker, name, f"its command pipe is broken ({e})")
 
     def _fail(self, worker: int, what: str, why: str):
         proc = self._procs[worker]
@@ -245,16 +254,34 @@ class AlePool:
         self._close(text)
         raise AlePoolError(text)
 
+    def _poller(self, workers: tuple[int, ...]) -> select.poll:
+        poller = self._pollers.get(workers)
+        if poller is None:
+            poller = select.poll()
+            for w in workers:
+                poller.register(self._conns[2 * w + 1].fileno(), select.POLLIN)
+            self._pollers[workers] = poller
+        return poller
+
     def _wait(self, workers, what: str, start_timeout: bool = False) -> list:
-        """Collect one reply per worker; a death, an error or a timeout raises."""
+        """Collect one reply per worker; a death, an error or a timeout raises.
+
+        Blocks in one `poll` over the workers' reply pipes (a dead worker's pipe reads as
+        EOF); every 0.25 s without a reply it also checks that the processes still live.
+        """
+        workers = tuple(workers)
         replies: dict[int, object] = {}
-        pending = {self._conns[2 * w + 1]: w for w in workers}
+        pending = {self._conns[2 * w + 1].fileno(): w for w in workers}
         timeout = max(self.timeout_s, 30.0) if start_timeout else self.timeout_s
         deadline = time.monotonic() + timeout
+        poller = self._poller(workers)
         while pending:
-            ready = connection.wait(list(pending), timeout=min(0.25, timeout))
-            for conn in ready:
-                w = pending.pop(conn)
+            events = poller.poll(1000 * min(0.25, timeout))
+            for fd, _ in events:
+                w = pending.pop(fd, None)
+                if w is None:  # answered already (poll reports EOF until unregistered)
+                    continue
+                conn = self._conns[2 * w + 1]
                 try:
                     status, payload = conn.recv()
                 except (EOFError, OSError):
@@ -266,11 +293,14 @@ class AlePool:
                 if status != "ok":
                     self._fail(w, what, f"the emulator raised:\n{payload}")
                 replies[w] = payload
-            for conn, w in list(pending.items()):
-                code = self._procs[w].poll()
-                if code is not None and not conn.poll():
-                    self._fail(w, what, f"the worker exited (exit code {code})")
-            if pending and time.monotonic() > deadline:
+            if not pending:
+                break
+            if not events:
+                for fd, w in list(pending.items()):
+                    code = self._procs[w].poll()
+                    if code is not None and not self._conns[2 * w + 1].poll():
+                        self._fail(w, what, f"the worker exited (exit code {code})")
+            if time.monotonic() > deadline:
                 w = next(iter(pending.values()))
                 self._fail(w, what, f"no reply within timeout_s={timeout:g} s")
         return [replies[w] for w in workers]
@@ -316,33 +346,62 @@ class AlePool:
     def step(self, slots, seq, reset, frame_actions) -> tuple[np.ndarray, np.ndarray]:
         """Advance emulators `slots` (n,) by their rows of `frame_actions` (n, F) (-1 ends a
         row), restarting first those with `reset`. Returns `(ram (n, 128), reward (n,))`."""
+        slots = np.asarray(slots, np.int64).reshape(-1)
+        out = np.empty((slots.size, RAM_SIZE + 4), np.uint8)
+        self._step(slots, seq, reset, frame_actions, out)
+        return out[:, :RAM_SIZE], out[:, RAM_SIZE:].copy().view(np.float32).reshape(-1)
+
+    def _step(self, slots, seq, reset, frame_actions, out: np.ndarray) -> None:
+        """`step`, writing each emulator's RAM and its float32 reward's 4 bytes into the
+        rows of `out` (n, RAM_SIZE + 4) uint8 (the callback's packed result)."""
         with self._lock:
             self._check_open()
-            slots = np.asarray(slots, np.int64).reshape(-1)
-            seq = np.asarray(seq, np.int64).reshape(-1)
-            frame_actions = np.asarray(frame_actions).reshape(slots.size, -1)
+            slots = np.asarray(slots).reshape(-1)
+            n = slots.size
+            seq = np.asarray(seq).reshape(-1)
+            frame_actions = np.asarray(frame_actions).reshape(n, -1)
             call = self.host_calls + 1
-            self._validate(slots, seq, call)
-            if frame_actions.shape[1] > MAX_FRAMES:
-                raise ValueError(f"at most {MAX_FRAMES} frames per step, got "
-                                 f"{frame_actions.shape[1]}")
-            v = self._v
+            workers = self._validate(slots, seq, call)
             f = frame_actions.shape[1]
-            v["frame_actions"][slots, :f] = frame_actions
-            v["reset"][slots] = np.asarray(reset, np.uint8).reshape(-1)
+            if f > MAX_FRAMES:
+                raise ValueError(f"at most {MAX_FRAMES} frames per step, got {f}")
+            v = self._v
+            rows = v["frame_actions"]
+            rows[slots, :f] = frame_actions
+            if f < MAX_FRAMES:
+                rows[slots, f:] = -1  # a wider row written earlier must not run on
+            v["reset"][slots] = np.asarray(reset).reshape(-1) != 0
             v["active"][slots] = 1
             try:
-                self._command(slots, lambda w, s: ("step",), f"host step {call}")
+                for w in workers:
+                    self._send(w, _STEP_MSG)
+                self._wait(workers, f"host step {call}")
             finally:
                 if self._v is not None:
                     v["active"][slots] = 0
             self.host_calls = call
-            self.host_steps += slots.size
+            self.host_steps += n
             self._seq[slots] += 1
             self._last_used[slots] = call
-            return v["ram"][slots].copy(), v["reward"][slots].copy()
+            out[:, :RAM_SIZE] = v["ram"][slots]
+            out[:, RAM_SIZE:] = v["reward"][slots].view(np.uint8).reshape(n, 4)
 
-    def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int) -> None:
+    def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int) -> list[int]:
+        """Refuse unknown, repeated or stale slots; the workers that own `slots`.
+
+        Training steps the same slots every step, so the slot-set checks (and the owners)
+        are kept for the last set seen; a set stays valid since slots are never freed.
+        """
+        key = slots.astype(np.int64).tobytes()
+        if self._checked is None or self._checked[0] != key:
+            self._check_slots(slots, call)
+            self._checked = (key, [int(w) for w in np.unique(slots % self.num_workers)])
+        stale = self._seq[slots] != seq
+        if stale.any():
+            self._stale(slots, seq, stale, call)
+        return self._checked[1]
+
+    def _check_slots(self, slots: np.ndarray, call: int) -> None:
         if slots.size and (slots.min() < 0 or slots.max() >= self._next_fresh):
             bad = slots[(slots < 0) | (slots >= self._next_fresh)][0]
             raise StaleStateError(
@@ -355,16 +414,16 @@ class AlePool:
                 f"env {self.name!r}: host step {call}: one emulator slot appears twice in "
                 f"a batch (two env states share an emulator: was one reset state copied?)"
             )
-        stale = self._seq[slots] != seq
-        if stale.any():
-            i = int(np.flatnonzero(stale)[0])
-            raise StaleStateError(
-                f"env {self.name!r}: host step {call}: the env state of emulator slot "
-                f"{int(slots[i])} is stale (state at step {int(seq[i])}, emulator at "
-                f"{int(self._seq[slots[i]])}). A host-backed state can be stepped once: "
-                f"it cannot branch, and its slot is recycled after max_emulators="
-                f"{self.capacity} newer resets"
-            )
+
+    def _stale(self, slots, seq, stale, call: int):
+        i = int(np.flatnonzero(stale)[0])
+        raise StaleStateError(
+            f"env {self.name!r}: host step {call}: the env state of emulator slot "
+            f"{int(slots[i])} is stale (state at step {int(seq[i])}, emulator at "
+            f"{int(self._seq[slots[i]])}). A host-backed state can be stepped once: "
+            f"it cannot branch, and its slot is recycled after max_emulators="
+            f"{self.capacity} newer resets"
+        )
 
     def emulator_steps(self, slots) -> np.ndarray:
         """Agent steps each emulator has actually emulated (counted in the workers)."""
@@ -441,18 +500,24 @@ def _host_allocate(handle, key_data):
     return slots.reshape(batch), seq.reshape(batch), ram.reshape(batch + (RAM_SIZE,))
 
 
-def _host_step(handle, slot, seq, reset, frame_actions):
-    batch = np.shape(handle)
-    handle = np.asarray(handle).reshape(-1)
-    slot = np.asarray(slot).reshape(-1)
-    seq = np.asarray(seq).reshape(-1)
-    reset = np.asarray(reset).reshape(-1)
-    frames = np.asarray(frame_actions).reshape(handle.size, -1)
-    ram = np.zeros((handle.size, RAM_SIZE), np.uint8)
-    reward = np.zeros(handle.size, np.float32)
-    for pool, idx in _groups(handle):
-        ram[idx], reward[idx] = pool.step(slot[idx], seq[idx], reset[idx], frames[idx])
-    return ram.reshape(batch + (RAM_SIZE,)), reward.reshape(batch)
+def _host_step(packed):
+    """The step callback on the host: `packed` (..., 4 + F) int32 rows of (handle, slot,
+    seq, reset, F frame actions); returns (..., RAM_SIZE + 4) uint8 rows of the RAM and the
+    float32 reward's bytes."""
+    packed = np.asarray(packed)
+    batch = packed.shape[:-1]
+    rows = packed.reshape(-1, packed.shape[-1])
+    out = np.empty((rows.shape[0], RAM_SIZE + 4), np.uint8)
+    handle = rows[:, 0]
+    if rows.shape[0] and handle.min() == handle.max():  # the usual case: one pool
+        get_pool(int(handle[0]))._step(rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4:], out)
+    else:
+        for pool, idx in _groups(handle):
+            part = np.empty((idx.size, RAM_SIZE + 4), np.uint8)
+            r = rows[idx]
+            pool._step(r[:, 1], r[:, 2], r[:, 3], r[:, 4:], part)
+            out[idx] = part
+    return out.reshape(batch + (RAM_SIZE + 4,))
 
 
 def pool_allocate(handle: jax.Array, key: jax.Array):
@@ -478,15 +543,17 @@ def pool_step(handle, slot, seq, reset, frame_actions):
 
     `frame_actions` (F,) int32 holds one minimal-action index per emulated frame, -1 for
     no frame; `reset` restarts the emulator at the course start first.
+
+    The callback takes one operand and returns one result (the inputs packed into an int32
+    row, the RAM and the reward's 4 bytes into a uint8 row): `jax.pure_callback` pays a
+    `device_put` per operand and a conversion per result on every call, which with five
+    operands and two results cost more than the JAX side of the whole env step.
     """
-    out = (
-        jax.ShapeDtypeStruct((RAM_SIZE,), jnp.uint8),
-        jax.ShapeDtypeStruct((), jnp.float32),
-    )
-    return jax.pure_callback(
-        _host_step, out,
+    scalars = jnp.stack([
         jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
-        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.bool_),
-        jnp.asarray(frame_actions, jnp.int8),
-        vmap_method="broadcast_all",
-    )
+        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.int32),
+    ])
+    packed = jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
+    out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
+    res = jax.pure_callback(_host_step, out, packed, vmap_method="broadcast_all")
+    return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)

@@ -293,6 +293,32 @@ def test_one_host_call_per_step_under_nested_vmap_inside_scan(env):
 
 
 @pytest.mark.timeout(60)
+def test_a_batch_of_states_from_two_pools_steps_as_each_alone(env):
+    # The callback groups a batch by pool handle (the packed rows carry it).
+    other = envs.make("skiing", num_workers=1)
+    try:
+        p = env.task("target")
+        reset, play = _player(env, 4, 300, steering, True)
+        obs, alone = reset(jax.random.key(11), p)
+        _, mixed = reset(jax.random.key(11), p)
+        slot, seq, _ = other.pool.allocate(2)
+        mixed = mixed.replace(
+            handle=mixed.handle.at[2:].set(other.pool.handle),
+            slot=mixed.slot.at[2:].set(jnp.asarray(slot, jnp.int32)),
+            seq=mixed.seq.at[2:].set(jnp.asarray(seq, jnp.int32)),
+        )
+        calls = other.pool.host_calls
+        _, a = play(jax.random.key(12), obs, alone, p)
+        _, b = play(jax.random.key(12), obs, mixed, p)
+        np.testing.assert_array_equal(np.asarray(a["ram"]), np.asarray(b["ram"]))
+        np.testing.assert_array_equal(np.asarray(a["reward"]), np.asarray(b["reward"]))
+        assert other.pool.host_calls - calls == 300
+        np.testing.assert_array_equal(other.pool.emulator_steps(slot), 300)
+    finally:
+        other.close()
+
+
+@pytest.mark.timeout(60)
 def test_a_state_cannot_be_stepped_twice(env):
     p = env.task("target")
     reset, play = _player(env, 4, 300, steering, True)
