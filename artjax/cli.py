@@ -36,20 +36,23 @@ SCALES = {
             "navigation_steps": 300_000,
             "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
             "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
-            "skiing_steps": 300_000, "skiing_teacher_steps": 500_000,
+            "skiing_steps": 150_000, "skiing_teacher_steps": 250_000, "skiing_seeds": 2,
             "usar10_steps": 500_000, "usar10_teacher_steps": 3_000_000,
             "sweep_episodes": 1000,
-            # Skiing's schedule (100k burn-in, advice to 2M, TTI 500) scaled to 300k steps:
-            # p = 1 for 30k steps, ADR 0.999991 to p ~ 0.14 at a 250k cut-off (the paper's
-            # p at 2M), one adaptation after 33.5k steps with TTI 25.
+            # Skiing (host emulators, about 3k agent steps/s here): 2 seeds, 150k steps
+            # (unadvised students reach 90% of the ideal teacher's return by about 90k),
+            # teachers 250k (every gate by about 125k). Its schedule (100k burn-in, advice
+            # to 2M, TTI 500) scaled to 150k steps: p = 1 for 15k steps, ADR 0.999982 to
+            # p ~ 0.14 at a 125k cut-off (the paper's p at 2M), one adaptation after
+            # 16.8k steps with TTI 25.
             # USAR 10 rubble's (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from
             # 100k) scaled to 500k steps and 20 members: advice to 0 at 400k, one
             # adaptation (at 106k) of TTI 40.
             # USAR's adaptations (TTI 150 x 8192 steps, 3 rounds) scaled as its student
             # budget (1.5M of the paper's 7M): TTI 50. Skiing steps emulators on the host,
             # whose pool serves one device.
-            "overrides": {"skiing": {"advice.burn_in": 30_000, "advice.adr": 0.999991,
-                                     "advice.cutoff": 250_000, "adapt.start": 30_000,
+            "overrides": {"skiing": {"advice.burn_in": 15_000, "advice.adr": 0.999982,
+                                     "advice.cutoff": 125_000, "adapt.start": 15_000,
                                      "adapt.iterations": 25, "devices": 1},
                           "usar": {"adapt.iterations": 50},
                           "usar10": {"advice.ads": 1.25e-6, "advice.cutoff": 400_000,
@@ -185,7 +188,8 @@ def _scaled_base(env: str, scale: dict, where: Path):
     """The env's preset at the scale's budgets (and its overrides), runs under `where`."""
     from artjax import config as C
 
-    base = replace(C.preset(env), seeds=scale["seeds"], total_steps=scale[f"{env}_steps"],
+    base = replace(C.preset(env), seeds=scale.get(f"{env}_seeds", scale["seeds"]),
+                   total_steps=scale[f"{env}_steps"],
                    chunk_updates=5, teacher_steps=scale.get(f"{env}_teacher_steps", 0),
                    devices=scale.get("devices", 1), out=str(where))
     if env in scale.get("overrides", {}):
