@@ -71,9 +71,7 @@ JOINT = ("art", "art_joint", "non_adaptive")
 # runs share `OUT/ENV/METHOD/` (a method in several figures trains once); the figures and
 # tables are written next to them, `OUT/ENV/FIGURE.png` and `OUT/ENV/TABLE.md`. Fig. 3/4:
 # the four methods; Fig. 5: the transfer baselines; Fig. 11: navigation (left: the four
-# methods, right: the baselines); Fig. 12: the joint-data reward model. Skiing (host
-# emulators, about 2k steps/s here) is in Fig. 3 only so far: its Fig. 5 and 12 would add
-# about an hour at the cpu scale.
+# methods, right: the baselines); Fig. 12: the joint-data reward model.
 COMPARE_PARTS = {
     "fig11": (("navigation", FOUR, "fig11", "fig11_advice", "fig11"),
               ("navigation", BASELINES, "fig11_baselines", "fig11_baselines_advice",
@@ -82,10 +80,12 @@ COMPARE_PARTS = {
              ("pacman", FOUR, "fig3", "fig4", "fig3"),
              ("skiing", FOUR, "fig3", "fig4", "fig3")),
     "fig5": (("usar", BASELINES, "fig5", "fig5_advice", "fig5"),
-             ("pacman", BASELINES, "fig5", "fig5_advice", "fig5")),
+             ("pacman", BASELINES, "fig5", "fig5_advice", "fig5"),
+             ("skiing", BASELINES, "fig5", "fig5_advice", "fig5")),
     "fig12": (("usar", JOINT, "fig12", "fig12_advice", "fig12"),
               ("pacman", JOINT, "fig12", "fig12_advice", "fig12"),
-              ("navigation", JOINT, "fig12", "fig12_advice", "fig12")),
+              ("navigation", JOINT, "fig12", "fig12_advice", "fig12"),
+              ("skiing", JOINT, "fig12", "fig12_advice", "fig12")),
 }
 
 
