@@ -32,6 +32,7 @@ FIGURES = (
     ("usar", "fig12", "Fig. 12: USAR, the joint-data reward model"),
     ("pacman", "fig12", "Fig. 12: Pacman, the joint-data reward model"),
     ("navigation", "fig12", "Fig. 12: navigation, the joint-data reward model"),
+    ("skiing", "fig12", "Fig. 12: Skiing, the joint-data reward model"),
     ("usar10", "fig6", "Fig. 6/7: USAR with 10 rubble, students at four rubble rewards"),
 )
 # The figure drawn beside each (advice probability; Fig. 7's evaluation beside Fig. 6).
