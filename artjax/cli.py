@@ -117,6 +117,13 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     print(f"artjax reproduce --scale {args.scale} -> {out}/")
+    from artjax import progress
+
+    job = _plan(only, scale, out)
+    todo = sum(r.done_steps < r.member_steps for r in job.runs.values())
+    print(f"{len(job.runs)} runs planned, {todo} to train; each run's progress line ends "
+          "with the job's (rough) ETA")
+    progress.start(job)
     for part in only:
         if part not in PARTS:
             print(f"[{part}] not available yet: its issue has not landed")
@@ -182,6 +189,25 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
     figure, advice_figure, table = names
     compare.report(base, methods, where, episodes=scale["episodes"], figure=figure,
                    advice_figure=advice_figure, table=table)
+
+
+def _plan(only: list[str], scale: dict, out: Path):
+    """Every run the parts in `only` train, for the job's progress line."""
+    from artjax import progress, rubble_sweep, teachers
+
+    job = progress.Job()
+    for part in only:
+        comparisons = list(COMPARE_PARTS.get(part, ()))
+        if part == "fig6":
+            comparisons.append((rubble_sweep.ENV, rubble_sweep.METHODS))
+        for env, methods, *_ in comparisons:
+            base = _scaled_base(env, scale, out / env)
+            members = base.seeds * (len(rubble_sweep.TASKS) if part == "fig6" else 1)
+            for m in methods:
+                run_dir = out / env / m
+                job.add(run_dir, f"{part} {env}/{m}", env, members * base.total_steps,
+                        teachers.is_complete(run_dir))
+    return job
 
 
 def _scaled_base(env: str, scale: dict, where: Path):

@@ -34,6 +34,7 @@ import numpy as np
 from artjax import config as config_lib
 from artjax import host_state as host_lib
 from artjax import parallel
+from artjax import progress as progress_lib
 from artjax.train import make_train
 
 
@@ -200,8 +201,11 @@ def _restore_local(path: Path, abstract_state):
 class Progress:
     """One updating line: env steps, steps/s, mean return, ETA."""
 
-    def __init__(self, total_steps: int, stream=None):
+    def __init__(self, total_steps: int, stream=None, run_dir: Path | None = None,
+                 members: int = 1):
         self.total = total_steps
+        self.run_dir = run_dir  # reported to a job's progress (`artjax.progress`), if any
+        self.members = members
         self.stream = sys.stderr if stream is None else stream  # the current one, not import's
         self.t0 = time.perf_counter()
         self.tty = self.stream.isatty()
@@ -215,6 +219,10 @@ class Progress:
         eta_s = f"{eta:.0f}s" if math.isfinite(eta) else "?"
         line = (f"[{pct:5.1f}%] {steps:,}/{self.total:,} steps/seed  {rate:,.0f} steps/s/seed  "
                 f"return {ret_s}  ETA {eta_s}")
+        job = progress_lib.current()
+        if job is not None and self.run_dir is not None:
+            status = job.update(self.run_dir, steps * self.members, rate * self.members)
+            line += f"  {status}" if status else ""
         end = "\n" if (final or not self.tty) else "\r"
         print(line, end=end, file=self.stream, flush=True)
 
@@ -395,7 +403,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     current = (state, host.capture(state) if host is not None else None)
 
     steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
-    bar = Progress(trainer.total_updates * cfg.ppo.batch_size) if progress else None
+    bar = (Progress(trainer.total_updates * cfg.ppo.batch_size, run_dir=run_dir,
+                    members=len(labels)) if progress else None)
     done_at_start = start_chunk * steps_per_chunk
     last_saved = start_chunk
     try:

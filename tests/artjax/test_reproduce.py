@@ -29,6 +29,9 @@ def test_tiny_reproduce_writes_its_parts_and_skips_them_on_a_rerun(tmp_path, mon
     monkeypatch.setattr(table_d, "measure", _small(table_d.measure))
     out = tmp_path / "results"
     assert cli.cmd_reproduce(Args(out)) == 0
+    first = capsys.readouterr()
+    assert "2 runs planned, 2 to train" in first.out
+    assert "fig12 navigation/non_adaptive, 0/2 runs done, job ETA" in first.err
     for name in ("navigation/fig12.png", "navigation/fig12_advice.png", "navigation/fig12.md",
                  "navigation/fig12.json", "table_d.md", "table_d.json", "REPORT.md"):
         assert (out / name).exists(), name
