@@ -170,7 +170,7 @@ class AlePool:
         self._closed_because: str | None = None
         self._finalizer = None
         self._pollers: dict[tuple[int, ...], select.poll] = {}
-        self._checked: tuple[bytes, list[int]] | None = None  # last slot set validated
+        self._checked = None  # (key, workers, index) of the last slot set validated
         _POOLS[self.handle] = self
 
     # --- life cycle --------------------------------------------------------------------
@@ -361,45 +361,52 @@ class AlePool:
             seq = np.asarray(seq).reshape(-1)
             frame_actions = np.asarray(frame_actions).reshape(n, -1)
             call = self.host_calls + 1
-            workers = self._validate(slots, seq, call)
+            workers, idx = self._validate(slots, seq, call)
             f = frame_actions.shape[1]
             if f > MAX_FRAMES:
                 raise ValueError(f"at most {MAX_FRAMES} frames per step, got {f}")
             v = self._v
             rows = v["frame_actions"]
-            rows[slots, :f] = frame_actions
+            rows[idx, :f] = frame_actions
             if f < MAX_FRAMES:
-                rows[slots, f:] = -1  # a wider row written earlier must not run on
-            v["reset"][slots] = np.asarray(reset).reshape(-1) != 0
-            v["active"][slots] = 1
+                rows[idx, f:] = -1  # a wider row written earlier must not run on
+            v["reset"][idx] = np.asarray(reset).reshape(-1) != 0
+            v["active"][idx] = 1
             try:
                 for w in workers:
                     self._send(w, _STEP_MSG)
                 self._wait(workers, f"host step {call}")
             finally:
                 if self._v is not None:
-                    v["active"][slots] = 0
+                    v["active"][idx] = 0
             self.host_calls = call
             self.host_steps += n
-            self._seq[slots] += 1
-            self._last_used[slots] = call
-            out[:, :RAM_SIZE] = v["ram"][slots]
-            out[:, RAM_SIZE:] = v["reward"][slots].view(np.uint8).reshape(n, 4)
+            self._seq[idx] += 1
+            self._last_used[idx] = call
+            out[:, :RAM_SIZE] = v["ram"][idx]
+            out[:, RAM_SIZE:] = v["reward"][idx].view(np.uint8).reshape(n, 4)
 
-    def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int) -> list[int]:
-        """Refuse unknown, repeated or stale slots; the workers that own `slots`.
+    def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int):
+        """Refuse unknown, repeated or stale slots: `(workers owning slots, index)`, the
+        index a slice where the slots are consecutive (cheaper than a fancy index).
 
         Training steps the same slots every step, so the slot-set checks (and the owners)
         are kept for the last set seen; a set stays valid since slots are never freed.
         """
-        key = slots.astype(np.int64).tobytes()
-        if self._checked is None or self._checked[0] != key:
+        key = (slots.dtype.char, slots.tobytes())
+        checked = self._checked
+        if checked is None or checked[0] != key:
             self._check_slots(slots, call)
-            self._checked = (key, [int(w) for w in np.unique(slots % self.num_workers)])
-        stale = self._seq[slots] != seq
+            workers = [int(w) for w in np.unique(slots % self.num_workers)]
+            idx = slots.astype(np.int64)
+            if idx.size and (np.diff(idx) == 1).all():
+                idx = slice(int(idx[0]), int(idx[-1]) + 1)
+            checked = self._checked = (key, workers, idx)
+        idx = checked[2]
+        stale = self._seq[idx] != seq
         if stale.any():
             self._stale(slots, seq, stale, call)
-        return self._checked[1]
+        return checked[1], idx
 
     def _check_slots(self, slots: np.ndarray, call: int) -> None:
         if slots.size and (slots.min() < 0 or slots.max() >= self._next_fresh):
@@ -509,7 +516,7 @@ def _host_step(packed):
     rows = packed.reshape(-1, packed.shape[-1])
     out = np.empty((rows.shape[0], RAM_SIZE + 4), np.uint8)
     handle = rows[:, 0]
-    if rows.shape[0] and handle.min() == handle.max():  # the usual case: one pool
+    if rows.shape[0] and (handle == handle[0]).all():  # the usual case: one pool
         get_pool(int(handle[0]))._step(rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4:], out)
     else:
         for pool, idx in _groups(handle):
