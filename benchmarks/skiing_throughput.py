@@ -10,8 +10,16 @@ Two questions about the host bridge (`envs/ale_pool.py`):
      workers.
 
 Sticky actions are off here (frame skip 4) so the replay's frames are the actions
-repeated; the emulation cost does not depend on that. Each number is the median of
-`--repeats` timed runs after a warm-up (compile included there, not in the timings).
+repeated; the emulation cost does not depend on that. The worker counts take turns within
+every repeat (rollout, then its replay, for each count), so each ratio compares runs made
+side by side, and every ratio is the median of its per-repeat values (the steps/s columns:
+medians of the repeats). Warm-up and compile are not timed.
+
+Where the time of a rollout step goes: `host` is the time inside the pool's step call
+(writing the inputs, waking the workers, waiting for their emulation, reading the
+outputs), `outside` the rest of the step: the policy and the env's JAX code, and
+`pure_callback`'s own cost (its operand's `device_put`, the conversions, the hand-over
+between XLA and Python); the loop pays only the host part.
 
     python benchmarks/skiing_throughput.py                    # 2 seeds x 8 envs, 1 and 2 workers
     python benchmarks/skiing_throughput.py --seeds 2 --envs 8 --steps 500 --workers 1 2
@@ -111,43 +119,78 @@ def cpu_seconds(pids) -> float:
     return total / tick
 
 
-def measure(num_workers: int, args) -> dict:
-    env = envs.make("skiing", num_workers=num_workers)
-    params = sk.skiing_params(sk.TARGET_WEIGHTS, sticky_prob=0.0, frameskip=FRAMESKIP)
-    reset, play = make_rollout(env, params, args.seeds, args.envs, args.steps)
-    weights = mlp_init(jax.random.key(0))
-    n = args.seeds * args.envs * args.steps
+class Setup:
+    """One pool of `num_workers` workers, its compiled rollout, and the rollout's state."""
 
-    def keys(i):
-        return jax.random.split(jax.random.key(100 + i), args.seeds)
+    def __init__(self, num_workers: int, args):
+        self.workers, self.args = num_workers, args
+        self.env = envs.make("skiing", num_workers=num_workers)
+        params = sk.skiing_params(sk.TARGET_WEIGHTS, sticky_prob=0.0, frameskip=FRAMESKIP)
+        reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps)
+        self.weights = mlp_init(jax.random.key(0))
+        t0 = time.perf_counter()
+        self.obs, self.state = reset(self.keys(0))  # starts the workers, makes the emulators
+        (self.obs, self.state), _ = jax.block_until_ready(
+            self.play(self.keys(1), self.obs, self.state, self.weights)
+        )  # compile
+        self.compile_s = time.perf_counter() - t0
+        self.rows: list[dict] = []
 
-    t0 = time.perf_counter()
-    obs, state = reset(keys(0))  # starts the workers and creates the emulators
-    (obs, state), _ = jax.block_until_ready(play(keys(1), obs, state, weights))  # compile
-    compile_s = time.perf_counter() - t0
-    t_jax, t_py, busy = [], [], []
-    for i in range(args.repeats):
+    def keys(self, i):
+        return jax.random.split(jax.random.key(100 + i), self.args.seeds)
+
+    def repeat(self, i: int) -> dict:
+        """One timed rollout and the Python replay of its frames."""
+        pool, n = self.env.pool, self.args.steps
         # Snapshot the emulators, so the Python loop can replay the same frames from the
         # same states on emulators of its own.
-        blobs = env.pool.get_states(np.asarray(state.slot).reshape(-1))
-        first_reset = np.asarray(state.needs_reset).reshape(-1)
-        c0, t0 = cpu_seconds(env.pool.worker_pids), time.perf_counter()
-        (obs, state), (actions, done) = jax.block_until_ready(
-            play(keys(i + 2), obs, state, weights)
+        blobs = pool.get_states(np.asarray(self.state.slot).reshape(-1))
+        first_reset = np.asarray(self.state.needs_reset).reshape(-1)
+        c0, h0, t0 = cpu_seconds(pool.worker_pids), pool.host_seconds, time.perf_counter()
+        (self.obs, self.state), (actions, done) = jax.block_until_ready(
+            self.play(self.keys(i + 2), self.obs, self.state, self.weights)
         )
-        t_jax.append(time.perf_counter() - t0)
-        busy.append((cpu_seconds(env.pool.worker_pids) - c0) / t_jax[-1])
-        slots, seq = env.pool.set_states(blobs)
-        seconds, ram = replay(env.pool, np.asarray(actions), np.asarray(done), slots, seq,
-                              first_reset)
-        t_py.append(seconds)
+        jax_s = time.perf_counter() - t0
+        host_s = pool.host_seconds - h0
+        busy = (cpu_seconds(pool.worker_pids) - c0) / jax_s
+        slots, seq = pool.set_states(blobs)
+        py_s, ram = replay(pool, np.asarray(actions), np.asarray(done), slots, seq,
+                           first_reset)
         going = ~np.asarray(done)[:, -1].reshape(-1)  # (an ended episode shows the start)
-        if not np.array_equal(ram[going], np.asarray(state.ram).reshape(-1, 128)[going]):
+        if not np.array_equal(ram[going], np.asarray(self.state.ram).reshape(-1, 128)[going]):
             raise AssertionError("the Python replay diverged from the jitted rollout")
-    env.close()
-    jax_s, py_s = statistics.median(t_jax), statistics.median(t_py)
-    return dict(workers=num_workers, compile_s=compile_s, jax_sps=n / jax_s, py_sps=n / py_s,
-                overhead=jax_s / py_s - 1.0, busy=statistics.median(busy))
+        row = dict(jax_s=jax_s, py_s=py_s, busy=busy, host_ms=1e3 * host_s / n,
+                   outside_ms=1e3 * (jax_s - host_s) / n, loop_ms=1e3 * py_s / n)
+        self.rows.append(row)
+        return row
+
+
+def measure_all(args) -> list[dict]:
+    """Every worker count in turn within each repeat; per-count medians and ratios."""
+    setups = [Setup(w, args) for w in args.workers]
+    try:
+        for i in range(args.repeats):
+            for st in setups:
+                st.repeat(i)
+    finally:
+        for st in setups:
+            st.env.close()
+    n = args.seeds * args.envs * args.steps
+    base = {st.workers: st for st in setups}.get(1)
+    out = []
+    for st in setups:
+        med = {k: statistics.median(r[k] for r in st.rows) for k in st.rows[0]}
+        r = dict(workers=st.workers, compile_s=st.compile_s, jax_sps=n / med["jax_s"],
+                 py_sps=n / med["py_s"], busy=med["busy"], host_ms=med["host_ms"],
+                 outside_ms=med["outside_ms"], loop_ms=med["loop_ms"],
+                 overhead=statistics.median(x["jax_s"] / x["py_s"] - 1 for x in st.rows))
+        if base is not None:
+            r["speedup_jax"] = statistics.median(
+                b["jax_s"] / x["jax_s"] for b, x in zip(base.rows, st.rows, strict=True))
+            r["speedup_py"] = statistics.median(
+                b["py_s"] / x["py_s"] for b, x in zip(base.rows, st.rows, strict=True))
+        out.append(r)
+    return out
 
 
 def main(argv=None) -> None:
@@ -155,24 +198,28 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args(argv)
-    rows = [measure(w, args) for w in args.workers]
-    base = {r["workers"]: r for r in rows}.get(1)
+    load0 = os.getloadavg()[0]
+    rows = measure_all(args)
     cpu = platform.processor() or platform.machine()
     print(f"\nALE Skiing, {args.seeds} seeds x {args.envs} envs, {args.steps} steps, frame "
           f"skip {FRAMESKIP}; median of {args.repeats}; {cpu}, jax {jax.__version__}, "
-          f"{len(os.sched_getaffinity(0))} cores, load average {os.getloadavg()[0]:.1f}\n")
+          f"{len(os.sched_getaffinity(0))} cores, load average {load0:.1f} before, "
+          f"{os.getloadavg()[0]:.1f} after\n")
     print("| workers | jitted rollout (agent steps/s) | Python loop, same frames (steps/s) "
           "| callback overhead | speed-up vs 1 worker (rollout / loop) "
+          "| rollout step: host + outside (ms) | loop step (ms) "
           "| worker CPU s per wall s (rollout) | compile + warm-up (s) |")
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        speed = (f"{r['jax_sps'] / base['jax_sps']:.2f}x / {r['py_sps'] / base['py_sps']:.2f}x"
-                 if base else "n/a")
+        speed = (f"{r['speedup_jax']:.2f}x / {r['speedup_py']:.2f}x"
+                 if "speedup_jax" in r else "n/a")
         print(f"| {r['workers']} | {r['jax_sps']:,.0f} | {r['py_sps']:,.0f} | "
-              f"{100 * r['overhead']:+.1f}% | {speed} | {r['busy']:.2f} | {r['compile_s']:.1f} |")
+              f"{100 * r['overhead']:+.1f}% | {speed} | "
+              f"{r['host_ms']:.2f} + {r['outside_ms']:.2f} | {r['loop_ms']:.2f} | "
+              f"{r['busy']:.2f} | {r['compile_s']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -126,7 +126,7 @@ class Worker:
         rows = v["frame_actions"][mine].tolist()
         resets = v["reset"][mine].tolist()
         ram, reward, steps = v["ram"], v["reward"], v["steps"]
-        for s, row, reset in zip(mine.tolist(), rows, resets):
+        for s, row, reset in zip(mine.tolist(), rows, resets, strict=True):
             ale = self.emulators.get(s)
             if ale is None:
                 raise RuntimeError(f"emulator slot {s} was never allocated on this worker")

@@ -159,6 +159,7 @@ class AlePool:
         self.host_calls = 0  # step callbacks served (one per agent step of a batch)
         self.host_steps = 0  # emulator steps served (batch sizes summed)
         self.allocate_calls = 0  # reset callbacks served (one per reset of a batch)
+        self.host_seconds = 0.0  # wall time inside step calls (the host side of a step)
         self._seq = np.zeros(self.capacity, np.int64)
         self._last_used = np.full(self.capacity, -1, np.int64)
         self._next_fresh = 0
@@ -296,7 +297,7 @@ class AlePool:
             if not pending:
                 break
             if not events:
-                for fd, w in list(pending.items()):
+                for w in list(pending.values()):
                     code = self._procs[w].poll()
                     if code is not None and not self._conns[2 * w + 1].poll():
                         self._fail(w, what, f"the worker exited (exit code {code})")
@@ -355,6 +356,7 @@ class AlePool:
         """`step`, writing each emulator's RAM and its float32 reward's 4 bytes into the
         rows of `out` (n, RAM_SIZE + 4) uint8 (the callback's packed result)."""
         with self._lock:
+            start = time.perf_counter()
             self._check_open()
             slots = np.asarray(slots).reshape(-1)
             n = slots.size
@@ -385,6 +387,7 @@ class AlePool:
             self._last_used[idx] = call
             out[:, :RAM_SIZE] = v["ram"][idx]
             out[:, RAM_SIZE:] = v["reward"][idx].view(np.uint8).reshape(n, 4)
+            self.host_seconds += time.perf_counter() - start
 
     def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int):
         """Refuse unknown, repeated or stale slots: `(workers owning slots, index)`, the
