@@ -105,6 +105,61 @@ def state_action_pairs(env, params_a, params_b, key: jax.Array, num_envs: int = 
     )
 
 
+def host_state_action_pairs(env, params_a, params_b, key: jax.Array, num_envs: int = 16,
+                            steps: int = 128) -> Pairs:
+    """`state_action_pairs` for an env whose state lives on the host (Skiing's emulators),
+    which cannot be vmapped over actions: at each visited state the emulators are saved
+    (`env.host_state`, ALE cloneState with its RNG), every action is tried from a copy
+    restored from them, and the random policy's own action is then taken from another
+    copy, all with the same key, so that the step taken is one of the steps tried. Both
+    tasks' rewards come from the same tried step (its events), as in the JAX version."""
+    if not hasattr(env, "host_state"):
+        raise ValueError(f"{env.name} keeps no host state; use state_action_pairs")
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+
+    @jax.jit
+    def tried(keys, state, action):
+        _, new, _, _, _, info = jax.vmap(env.transition, in_axes=(0, 0, 0, None))(
+            keys, state, action, params_b)
+        reward = jax.vmap(env.reward, in_axes=(0, 0, None))
+        return reward(info["events"], new, params_a), reward(info["events"], new, params_b)
+
+    k_reset, k_run = jax.random.split(key)
+    obs, state = reset(jax.random.split(k_reset, num_envs), params_b)
+    rec = {"obs": [], "a": [], "b": [], "legal": [], "action": [], "done": []}
+    for k in jax.random.split(k_run, steps):
+        k_act, k_env = jax.random.split(k)
+        keys = jax.random.split(k_env, num_envs)
+        legal = jax.vmap(env.action_mask, in_axes=(0, None))(state, params_b)
+        action = jax.random.categorical(k_act, jnp.where(legal, 0.0, -jnp.inf))
+        saved = env.host_state(state)
+        ra, rb = zip(*(tried(keys, env.restore_host_state(state, saved),
+                             jnp.full((num_envs,), a, jnp.int32))
+                       for a in range(env.num_actions)), strict=True)
+        rec["obs"].append(np.asarray(obs))
+        rec["a"].append(np.stack([np.asarray(r) for r in ra], 1))
+        rec["b"].append(np.stack([np.asarray(r) for r in rb], 1))
+        rec["legal"].append(np.asarray(legal))
+        rec["action"].append(np.asarray(action))
+        obs, state, reward, _, _, info = step(keys, env.restore_host_state(state, saved),
+                                              action, params_b)
+        taken = rec["b"][-1][np.arange(num_envs), rec["action"][-1]]
+        if not np.array_equal(np.asarray(reward), taken):  # the emulators did not branch
+            raise RuntimeError(f"{env.name}: a step from restored emulators differs from the "
+                               "same step tried before; cloneState does not branch exactly")
+        rec["done"].append(np.asarray(info["episode_done"]))
+    n = num_envs * steps
+    idx = np.arange(n - num_envs)
+    keep = ~np.concatenate(rec["done"])[idx]
+    return Pairs(
+        reward_a=np.concatenate(rec["a"]), reward_b=np.concatenate(rec["b"]),
+        legal=np.concatenate(rec["legal"]), s_idx=idx[keep],
+        action=np.concatenate(rec["action"])[idx][keep], next_idx=idx[keep] + num_envs,
+        obs=np.concatenate(rec["obs"]),
+    )
+
+
 def reward_difference(pairs: Pairs, legal_only: bool = True) -> dict:
     """The paper's D and D_norm over `pairs` (legal actions only, by default: the paper
     counted moves into walls and other invalid actions out)."""

@@ -23,7 +23,11 @@ from artjax import reward_similarity as rs
 
 # env -> (source task, target task); the paper's (D, D_norm) where it gives them.
 TASKS = {"navigation": ("source", "target"), "usar": ("source", "target"),
-         "usar10": ("teacher", "rubble_0.5"), "pacman": ("source", "target")}
+         "usar10": ("teacher", "rubble_0.5"), "pacman": ("source", "target"),
+         "skiing": ("source", "target")}
+# Skiing's emulators branch on the host (save, try each action, restore): a few seconds per
+# visited step here, so fewer states than the JAX envs' 64 x 128.
+HOST_SIZE = (8, 64)
 PAPER = {"usar": (0.0011848, 0.0023697), "skiing": (66.67, 0.000741),
          "pacman": (114.0, 0.02286)}
 GAMMA = 0.99
@@ -64,8 +68,17 @@ def measure(env_name: str, runs: Path | None = None, num_envs: int = 64, steps: 
 
     src, tgt = TASKS[env_name]
     env = envs.make(env_name)
-    pairs = rs.state_action_pairs(env, env.task(src), env.task(tgt),
-                                  jax.random.PRNGKey(seed), num_envs, steps)
+    if hasattr(env, "host_state"):
+        try:
+            pairs = rs.host_state_action_pairs(env, env.task(src), env.task(tgt),
+                                               jax.random.PRNGKey(seed),
+                                               *(min(a, b) for a, b in
+                                                 zip(HOST_SIZE, (num_envs, steps), strict=True)))
+        finally:
+            env.close()
+    else:
+        pairs = rs.state_action_pairs(env, env.task(src), env.task(tgt),
+                                      jax.random.PRNGKey(seed), num_envs, steps)
     row = {"env": env_name, "source": src, "target": tgt, **rs.reward_difference(pairs)}
     cover = (pairs.s_idx, pairs.action, pairs.next_idx, GAMMA)
     row["epic_source_target"] = rs.epic_tabular(pairs.reward_a, pairs.reward_b, *cover)
@@ -122,9 +135,10 @@ def write(rows: list[dict], out: Path) -> Path:
         if "models_error" in r:
             lines.append(f"\n{r['env']}: the ART run's models could not be read "
                          f"({r['models_error']}).")
-    lines.append("\nSkiing: not measured. Trying every action from one visited state needs "
-                 "the emulator to branch, which the host pool does not do (a state steps "
-                 "once); paper: D 66.67, D_norm 0.000741.")
+    if any(r["env"] == "skiing" for r in rows):
+        lines.append("\nSkiing: each visited state's emulators are saved (ALE cloneState) and "
+                     "every action tried from a restored copy, then the policy's own action "
+                     f"taken from another copy; {HOST_SIZE[0]} envs x {HOST_SIZE[1]} steps.")
     path = out / "table_d.md"
     path.write_text("\n".join(lines) + "\n")
 
@@ -138,7 +152,13 @@ def write(rows: list[dict], out: Path) -> Path:
     return path
 
 
-ENVS = ("navigation", "usar", "usar10", "pacman")
+def _has_ale() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ale_py") is not None
+
+
+ENVS = ("navigation", "usar", "usar10", "pacman") + (("skiing",) if _has_ale() else ())
 
 
 def run(out: Path, env_names=None, log=print, **kwargs) -> Path:

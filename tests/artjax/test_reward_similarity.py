@@ -118,3 +118,20 @@ def test_table_d_reads_an_art_runs_models(tmp_path):
     assert len(row["epic_adapted_target"]) == 2  # one per seed
     assert all(0.0 <= e <= 1.0 for e in row["epic_adapted_target"] + row["epic_m_source"])
     assert row["D"] >= 0 and 0 <= row["D_norm"] <= 1
+
+
+def test_skiing_pairs_branch_the_emulators_exactly():
+    pytest.importorskip("ale_py")
+    env = envs.make("skiing", max_emulators=64)
+    try:
+        src, tgt = env.task("source"), env.task("target")
+        pairs = rs.host_state_action_pairs(env, src, tgt, jax.random.PRNGKey(3), 4, 6)
+        again = rs.host_state_action_pairs(env, src, tgt, jax.random.PRNGKey(3), 4, 6)
+    finally:
+        env.close()
+    # Every action tried at 4 x 6 states, the step taken among them (checked inside),
+    # the same key giving the same tables.
+    assert pairs.reward_a.shape == (24, env.num_actions) == pairs.reward_b.shape
+    np.testing.assert_array_equal(pairs.reward_a, again.reward_a)
+    d = rs.reward_difference(pairs)
+    assert d["pairs"] == 24 * env.num_actions and d["D"] >= 0
