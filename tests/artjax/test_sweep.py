@@ -128,3 +128,49 @@ def envs_make(name):
     import envs
 
     return envs.make(name)
+
+
+SHARDED = r"""
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+import jax, numpy as np
+from artjax import runner
+from tests.artjax.test_sweep import TASKS, tiny
+
+assert jax.device_count() == 2
+out = Path(sys.argv[1])
+rows = {}
+for devices in (1, 2):
+    cfg = tiny(out / f"d{devices}", sweep_tasks=TASKS + ("rubble_0.125",), seeds=1,
+               devices=devices)  # 3 members: padded to 4 on 2 devices
+    state, _ = runner.run(cfg, progress=False)
+    rows[devices] = [json.loads(l) for l in open(out / f"d{devices}" / "metrics.jsonl")]
+    leaf = np.asarray(jax.tree.leaves(state.params)[0])[:3]
+    rows[f"p{devices}"] = leaf.ravel()[:32].tolist()
+print(json.dumps(rows))
+"""
+
+
+def test_sweep_members_sharded_over_two_devices_equal_one_device(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "PYTHONPATH": str(root)}
+    res = subprocess.run([sys.executable, "-c", SHARDED, str(tmp_path)], capture_output=True,
+                         text=True, env=env, cwd=root, timeout=500)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    # Within float rounding (3 members on one device vs 2 per device vectorise the
+    # task-dependent terms differently); every action, hence every return, the same.
+    np.testing.assert_allclose(out["p2"], out["p1"], rtol=1e-5, atol=1e-7)
+    for a, b in zip(out["1"], out["2"], strict=True):
+        for k, v in a.items():
+            if k in EXACT or k in ("seed", "task", "update"):
+                assert b[k] == v, k
+            elif v is not None:
+                np.testing.assert_allclose(b[k], v, rtol=1e-5, atol=1e-7, err_msg=k)
