@@ -137,15 +137,22 @@ def test_skiing_table_is_parsed_from_the_scripts_output():
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_quick_suite_writes_json_and_a_well_formed_section(tmp_path):
+    import importlib.util
+
     out, results = tmp_path / "suite.json", tmp_path / "RESULTS.md"
     results.write_text(HAND_WRITTEN)
+    # The parts whose peers are installed: `make test` has no `bench` extra (torch for the
+    # PPO peer, jumanji for Pacman's), so CI smoke-tests the ART pipeline alone.
+    has_bench = all(importlib.util.find_spec(m) for m in ("torch", "jumanji"))
+    parts = ["env", "ppo", "art"] if has_bench else ["art"]
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "suite.py"), "--quick",
-                    "--out", str(out), "--logs", str(tmp_path / "logs")],
+                    "--only", ",".join(parts), "--out", str(out),
+                    "--logs", str(tmp_path / "logs")],
                    check=True, cwd=ROOT, timeout=880)
     data = json.loads(out.read_text())
     assert data["quick"] and data["machine"]["cores"] and data["machine"]["versions"]["jax"]
-    ok = [p for p in suite.PARTS if p not in data["errors"]]
-    assert {"env", "ppo", "art"} <= set(ok), data["errors"]
+    ok = [p for p in suite.PARTS if p in data["parts"] and p not in data["errors"]]
+    assert set(parts) <= set(ok), data["errors"]
     art = data["parts"]["art"]["envs"]["navigation"]
     assert {m["method"] for m in art["methods"]} == {"no_advice", "art"}
     for m in art["methods"]:
