@@ -44,6 +44,18 @@ def _holds(ok) -> str:
     return "n/a" if ok is None else ("**yes**" if ok else "**no**")
 
 
+# Speed targets against a peer, or against the machine's peak, are judged only on a machine
+# that was not loaded beyond its cores (set by render): under load the peers did not slow
+# down alike (the torch peer lost 20x in the first shared run, JAX near nothing).
+LOADED = {"why": ""}
+
+
+def _speed(ok) -> str:
+    if LOADED["why"] and ok is not None and not QUICK["on"]:
+        return f"not judged ({LOADED['why']})"
+    return _holds(ok)
+
+
 # --- the tables ------------------------------------------------------------------------------
 def machine_lines(s: dict) -> list[str]:
     m = s.get("machine", {})
@@ -228,19 +240,19 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
         rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
                      f"{c5['ratio_vs_torch']:.2f}x (best 5-seed row: {c5.get('devices', 1)} "
                      "device(s))" if c5 else "not measured",
-                     _holds(c5["ratio_vs_torch"] >= 20 if c5 else None)])
+                     _speed(c5["ratio_vs_torch"] >= 20 if c5 else None)])
         cnn, cp = ppo_t["cnn"], ppo_t["cnn_peak"]
         rows.append(["PPO, paper-sized network: >= 3x the torch peer",
                      f"{cnn['ratio_vs_torch']:.2f}x (best JAX row: {cnn['seeds']} seed(s), "
                      f"{cnn.get('devices', 1)} device(s))" if cnn else "not measured",
-                     _holds(cnn["ratio_vs_torch"] >= 3 if cnn else None)])
+                     _speed(cnn["ratio_vs_torch"] >= 3 if cnn else None)])
         rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
                      f"{100 * cp['fraction_of_matmul_peak']:.1f}%" if cp else "not measured",
-                     _holds(cp["fraction_of_matmul_peak"] >= 0.8 if cp else None)])
+                     _speed(cp["fraction_of_matmul_peak"] >= 0.8 if cp else None)])
     if env_t is not None:
         rows.append(["Env stepping (USAR): >= 50x the NumPy peer",
                      f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs" if env_t else
-                     "not measured", _holds(env_t["ratio"] >= 50 if env_t else None)])
+                     "not measured", _speed(env_t["ratio"] >= 50 if env_t else None)])
     if art_t is not None:
         fits = art_t["fits"]
         worst = max(fits) if fits else None
@@ -270,6 +282,13 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
 def render(s: dict) -> str:
     parts, errors = s.get("parts", {}), s.get("errors", {})
     QUICK["on"] = bool(s.get("quick"))
+    m = s.get("machine", {})
+    cores = m.get("cores_usable") or m.get("cores") or 1
+    start, end = m.get("load_average_start", 0.0), m.get("load_average_end", 0.0)
+    # Loaded: others used half the cores when the suite began, or more than the cores
+    # beside the suite's own process at its end.
+    LOADED["why"] = (f"machine loaded: load average {start:.1f} / {end:.1f} at start / end "
+                     f"on {cores} cores" if start > cores / 2 or end > cores + 1 else "")
     body = ["## `make bench`: the latest run (generated)", "",
             "Written by `benchmarks/results_section.py` from `benchmarks/suite.json` (`make "
             "bench`); everything between the markers is overwritten on the next run. Each "

@@ -60,8 +60,9 @@ def fake_suite() -> dict:
            for e in ("navigation", "usar")}
     ski = [{"workers": 1, "rollout_sps": 1949.0, "loop_sps": 2528.0, "overhead": 0.297,
             "cells": {"speed-up vs 1 worker (rollout / loop)": "1.00x / 1.00x"}}]
+    idle = {**suite.machine("idle"), "load_average_start": 0.1, "load_average_end": 1.0}
     return {"quick": False, "repeats": 3, "wall_s": 600,
-            "machine": suite.machine("shared with other work"),
+            "machine": idle,
             "parts": {"env": {"command": "env", "rows": env_rows},
                       "ppo": {"command": "ppo", "matmul_peak": 2.4e11, "timed_updates": 3,
                               "rows": ppo},
@@ -105,6 +106,10 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert "compact network, 5 seeds: >= 20x the torch peer | 12.00x" in targets
     assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
     assert "### Peak RSS" in body and "ART pipeline, usar (all its methods) | 1,000 MB" in body
+    loaded = fake_suite()
+    loaded["machine"]["load_average_start"] = 3.0
+    busy = rs.render(loaded).split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    assert busy.count("not judged (machine loaded") == 4 and busy.count("**yes**") == 3
     quick = check_section(rs.update(HAND_WRITTEN, rs.render({**fake_suite(), "quick": True})))
     assert "**yes**" not in quick and "**no**" not in quick and "n/a (--quick)" in quick
     again = rs.update(once, rs.render({**fake_suite(), "wall_s": 1}))
