@@ -398,6 +398,14 @@ def cmd_plot(args) -> int:
         raise SystemExit(f"artjax plot: {where} holds no run of "
                          f"{', '.join(missing) or 'any method'} (runs there: "
                          f"{', '.join(found) or 'none'})")
+    first = C.load(where / methods[0] / "config.json")
+    if first.sweep_tasks:  # reward sweeps (Fig. 6/7): a panel per task, and the evaluation
+        from artjax import rubble_sweep
+
+        path = rubble_sweep.write(where, methods)
+        drawn = [p for p in ("fig6.png", "fig7.png") if (where / p).exists()]
+        print(f"wrote {path}, " + ", ".join(str(where / p) for p in drawn))
+        return 0
     refs = {}
     table = where / f"{args.table or args.figure}.json"
     if not table.exists():

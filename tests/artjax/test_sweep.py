@@ -86,6 +86,11 @@ def test_sweep_members_equal_their_single_task_runs(tmp_path):
         100 * result["per_task"]["rubble_0.5"]["aggregate"]["victim_found"])
     with pytest.raises(ValueError, match="sweep over 2 tasks"):
         curves.load_metric(tmp_path / "no_advice")
+    (tmp_path / "fig6.png").unlink()
+    from artjax import cli
+
+    assert cli.main(["plot", str(tmp_path), "--methods", "no_advice"]) == 0  # files alone
+    assert (tmp_path / "fig6.png").exists()
 
 
 def test_sweep_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
