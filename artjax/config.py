@@ -23,6 +23,7 @@ TEACHER_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "finetune", "kic
 ADVISING_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "iaa")
 ADAPTING_METHODS = ("art", "art_joint")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
+MEMBER_LOOPS = ("auto", "vmap", "map")
 PRESET_ENVS = ("navigation", "usar", "usar10", "pacman", "skiing")
 
 
@@ -228,6 +229,12 @@ class RunConfig:
     # seed of the first task, then the second's ...), each member trained on its own task's
     # params. Empty: the run trains `task` alone. When set, `task` must be one of them.
     sweep_tasks: tuple[str, ...] = ()
+    # How a device runs its members: "vmap" (vectorised: the fast way on an accelerator),
+    # "map" (one after another in a loop: on the CPU as fast, measured, and each member's
+    # result then does not depend on how many members share its device, so sharding over
+    # devices and processes is bit-exact), "auto" (map on the CPU, except for envs stepped
+    # on the host, whose one batched callback per step needs vmap; vmap elsewhere).
+    member_loop: str = "auto"
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -368,6 +375,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     if cfg.method not in METHODS:
         raise ConfigError(f"method: unknown method {cfg.method!r}; known: {', '.join(METHODS)}")
     _validate_sweep(cfg, tasks)
+    if cfg.member_loop not in MEMBER_LOOPS:
+        raise ConfigError(f"member_loop: use one of {', '.join(MEMBER_LOOPS)}, got "
+                          f"{cfg.member_loop!r}")
     for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")

@@ -71,13 +71,28 @@ def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 
     return jax.tree.map(lambda x: x[start:start + size], padded)
 
 
-def over_members(fn, env_params, sweep_params, devices: int):
-    """`fn(x, env_params)` (x: one member's key or state) vmapped over the members and
-    jitted over the devices: with the task's params as a constant, or for a sweep with
-    each member's own params (`sweep_params`, stacked) as a second argument."""
+def member_loop(cfg: config_lib.RunConfig, env) -> str:
+    """`cfg.member_loop` with "auto" resolved (see RunConfig): "vmap" or "map"."""
+    if cfg.member_loop != "auto":
+        return cfg.member_loop
+    if hasattr(env, "host_state") or jax.default_backend() != "cpu":
+        return "vmap"
+    return "map"
+
+
+def over_members(fn, env_params, sweep_params, devices: int, loop: str = "vmap"):
+    """`fn(x, env_params)` (x: one member's key or state) over the members, vmapped or
+    mapped (`loop`), jitted over the devices: with the task's params as a constant, or for
+    a sweep with each member's own params (`sweep_params`, stacked) as a second argument."""
+    if loop not in ("vmap", "map"):
+        raise ValueError(f"member loop {loop!r}: use vmap or map")
+
+    def over(f):
+        return jax.vmap(f) if loop == "vmap" else lambda *xs: jax.lax.map(lambda a: f(*a), xs)
+
     if sweep_params is None:
-        return parallel.jit_over_seeds(jax.vmap(lambda x: fn(x, env_params)), devices)
-    jitted = parallel.jit_over_seeds(jax.vmap(fn), devices)
+        return parallel.jit_over_seeds(over(lambda x: fn(x, env_params)), devices)
+    jitted = parallel.jit_over_seeds(over(fn), devices)
     return lambda x: jitted(x, sweep_params)
 
 
@@ -363,7 +378,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         raise RunError(f"devices: {cfg.env} steps host emulators; run it on one device "
                        "in one process")
     sweep_params = parallel.shard(member_params(env, cfg, layout), devices)
-    init = over_members(trainer.init, env_params, sweep_params, devices)
+    loop = member_loop(cfg, env)
+    init = over_members(trainer.init, env_params, sweep_params, devices, loop)
     # One compiled chunk per distinct plan (a plain method has one; a teaching schedule a
     # few: advising, adapting, after the cut-off). No buffer donation: on Ctrl-C the last
     # completed state must still be there to save.
@@ -372,7 +388,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     def chunk_fn(state, plan):
         if plan not in compiled:
             compiled[plan] = over_members(
-                lambda s, p: trainer.run_chunk(s, p, plan), env_params, sweep_params, devices)
+                lambda s, p: trainer.run_chunk(s, p, plan), env_params, sweep_params, devices,
+                loop)
         return compiled[plan](state)
 
     ckpts = Checkpoints(run_dir, sub=files.checkpoint_sub)

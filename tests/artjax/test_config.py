@@ -28,6 +28,7 @@ def test_presets_validate_and_match_spec():
         (dict(total_steps=0), "total_steps: must be positive"),
         (dict(total_steps=100), "total_steps: 100 is less than one batch"),
         (dict(seeds=-1), "seeds: must be positive"),
+        (dict(member_loop="pmap"), "member_loop: use one of auto, vmap, map"),
     ],
 )
 def test_bad_run_fields_are_named(change, match):

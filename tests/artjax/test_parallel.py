@@ -110,3 +110,36 @@ def test_train_on_two_devices_writes_the_single_device_metrics(tmp_path):
         assert (a["seed"], a["update"], a["episodes"], a["return_mean"]) == (
             b["seed"], b["update"], b["episodes"], b["return_mean"])
         assert a["entropy"] == pytest.approx(b["entropy"], rel=1e-5)  # a diagnostic mean
+
+
+RUNNER_SCRIPT = r"""
+import json, sys
+from dataclasses import replace
+import jax, numpy as np
+from artjax import config as C, runner
+
+# Pacman's preset (100 gradient steps per update): float rounding that differs in the last
+# bit grows within a few updates, so only a bit-exact member loop passes this.
+base = C.preset("pacman")
+out = {}
+for name, seeds, seed, devices in (("one", 3, 0, 1), ("two", 3, 0, 2), ("alone", 1, 2, 1)):
+    cfg = C.validate(replace(base, seeds=seeds, seed=seed, total_steps=1000 * 6,
+                             chunk_updates=3, devices=devices, out=f"{sys.argv[1]}/{name}"))
+    state, _ = runner.run(cfg, progress=False)
+    leaf = np.asarray(jax.tree.leaves(state.params)[0])
+    out[name] = leaf[:seeds].reshape(seeds, -1)[:, :64].tolist()
+print(json.dumps(out))
+"""
+
+
+def test_runs_are_bit_exact_whatever_the_devices(tmp_path):
+    """The runner's member loop on the CPU ("auto": one member after another) makes a
+    member's result independent of how many share its device: 3 seeds on 1 device, on 2
+    devices (padded to 4), and seed 2 trained alone give the same parameters, to the bit."""
+    env = {**os.environ, "XLA_FLAGS": f"{parallel.FLAG}=2", "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, "-c", RUNNER_SCRIPT, str(tmp_path)],
+                         capture_output=True, text=True, env=env, cwd=ROOT, timeout=540)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["one"] == out["two"]
+    assert out["alone"][0] == out["one"][2]
