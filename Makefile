@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 
 # Tests run on 2 workers (CI has 2 cores); each test has a timeout (pyproject.toml).
 test: install
-	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15 tests
 
 # The main job at a CPU-friendly scale: every part of the paper that exists so far.
 reproduce: install
