@@ -65,22 +65,35 @@ def evaluation(run_dir: Path, episodes: int, log=print) -> dict:
     return evaluate.evaluate_run(run_dir, episodes)
 
 
-def summary(out: Path, methods: list[str]) -> dict:
-    """Per task, per method: the return curve's summary (from the first unbiased step)
-    and the evaluation's per-seed percentages with their bootstrap intervals."""
+def return_curves(out: Path, methods: list[str]) -> tuple[config_lib.RunConfig, int, dict]:
+    """`(config, min_steps, {(task, method): Curves})`: each method's return curves per
+    task from the first unbiased step, read once for the table and the figure."""
     from artjax import compare
 
     out = Path(out)
     cfg = config_lib.load(out / methods[0] / "config.json")
     min_steps = compare.biased_steps(cfg)
+    per = {}
+    for m in methods:
+        rows = curves.read_rows(out / m)
+        for task in cfg.sweep_tasks:
+            c = curves.curves_from_rows(curves.task_rows(rows, task), "return_mean",
+                                        source=str(out / m / "metrics.jsonl"))
+            per[task, m] = curves.from_step(c, min_steps)
+    return cfg, min_steps, per
+
+
+def summary(out: Path, methods: list[str], loaded=None) -> dict:
+    """Per task, per method: the return curve's summary (from the first unbiased step)
+    and the evaluation's per-seed percentages with their bootstrap intervals."""
+    out = Path(out)
+    cfg, min_steps, per = loaded or return_curves(out, methods)
     table: dict = {"env": cfg.env, "tasks": list(cfg.sweep_tasks), "seeds": cfg.seeds,
                    "total_steps": cfg.total_steps, "min_steps": min_steps, "per_task": {}}
     for task in cfg.sweep_tasks:
         row = {}
         for m in methods:
-            c = curves.from_step(curves.load_metric(out / m, "return_mean", task=task),
-                                 min_steps)
-            entry = curves.summarise(c)
+            entry = curves.summarise(per[task, m])
             ev = _read_eval(out / m)
             if ev is not None:
                 table["episodes"] = ev["episodes"]
@@ -105,8 +118,9 @@ def _read_eval(run_dir: Path) -> dict | None:
 def write(out: Path, methods: list[str]) -> Path:
     """fig6.png, fig7.png (when evaluated), fig6.md and fig6.json from the run dirs."""
     out = Path(out)
-    table = summary(out, methods)
-    plot_fig6(out, methods, table)
+    loaded = return_curves(out, methods)
+    table = summary(out, methods, loaded)
+    plot_fig6(out, methods, table, loaded[2])
     evaluated = all(STATS[0][0] in table["per_task"][t][m]
                     for t in table["tasks"] for m in methods)
     if evaluated:
@@ -117,8 +131,9 @@ def write(out: Path, methods: list[str]) -> Path:
     return path
 
 
-def plot_fig6(out: Path, methods: list[str], table: dict) -> Path:
-    """One panel per task: each method's return on that task, mean and 95% band."""
+def plot_fig6(out: Path, methods: list[str], table: dict, per: dict) -> Path:
+    """One panel per task: each method's return on that task (`per[task, method]`, from
+    `return_curves`), mean and 95% band."""
     from artjax import plots
 
     plt = plots.plt
@@ -127,8 +142,7 @@ def plot_fig6(out: Path, methods: list[str], table: dict) -> Path:
                              sharey=True)
     for ax, task in zip(np.atleast_1d(axes), tasks, strict=True):
         for m in methods:
-            c = curves.from_step(curves.load_metric(out / m, "return_mean", task=task),
-                                 table["min_steps"])
+            c = per[task, m]
             mean, lo, hi = curves.band(c)
             col = plots.colour(m)
             ax.plot(c.steps, mean, color=col, lw=1.6, label=plots.LABELS.get(m, m))

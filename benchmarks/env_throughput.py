@@ -32,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
+from benchmarks.machine_info import cpu_model  # noqa: E402
 from benchmarks.peers import jumanji_pacman  # noqa: E402
 from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
 
@@ -117,14 +118,7 @@ def time_numpy(num_envs: int, num_steps: int, repeats: int) -> dict:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     return (
         f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
         f"jax {jax.__version__}, numpy {np.__version__}, backend {jax.default_backend()}"

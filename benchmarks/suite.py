@@ -34,6 +34,10 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.machine_info import cpu_model  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 PARTS = ("env", "ppo", "art", "skiing")
@@ -42,14 +46,7 @@ HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.parallel.
 
 def machine(note: str = "") -> dict:
     """CPU model, cores, memory, load and the versions that matter."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     ram_gb = None
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
