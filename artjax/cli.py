@@ -193,7 +193,7 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
 
 def _plan(only: list[str], scale: dict, out: Path):
     """Every run the parts in `only` train, for the job's progress line."""
-    from artjax import progress, rubble_sweep, teachers
+    from artjax import compare, progress, rubble_sweep, teachers
 
     job = progress.Job()
     for part in only:
@@ -204,7 +204,7 @@ def _plan(only: list[str], scale: dict, out: Path):
             base = _scaled_base(env, scale, out / env)
             members = base.seeds * (len(rubble_sweep.TASKS) if part == "fig6" else 1)
             for m in methods:
-                run_dir = out / env / m
+                run_dir = compare.run_dir_of(out / env, m)
                 job.add(run_dir, f"{part} {env}/{m}", env, members * base.total_steps,
                         teachers.is_complete(run_dir))
     return job

@@ -29,15 +29,46 @@ LABELS = {
 }
 
 
+# Methods whose run is another method's, bit for bit: the paper's "random" baseline (a
+# randomly initialised student without advice) is the no-advice student, same trainer, same
+# seeds. In a compare directory it is trained once and `random/` links to `no_advice/`.
+SAME_RUN = {"random": "no_advice"}
+
+
 def method_config(base: config_lib.RunConfig, method: str, out: Path) -> config_lib.RunConfig:
     return config_lib.validate(replace(base, method=method, out=str(out / method)))
 
 
+def run_dir_of(out: Path, method: str) -> Path:
+    """The directory that trains `method` in the compare directory `out`."""
+    return Path(out) / SAME_RUN.get(method, method)
+
+
+def _link_same_run(out: Path, method: str, log=print) -> None:
+    """`out/METHOD` -> `out/SAME_RUN[METHOD]` (relative, so the results folder can move)."""
+    link, target = Path(out) / method, SAME_RUN[method]
+    if link.is_symlink() and link.readlink() == Path(target):
+        return
+    if link.exists() or link.is_symlink():
+        from artjax import runner
+
+        raise runner.RunError(
+            f"{link} exists but is not a link to {target}/: {method} is the {target} run "
+            f"(same trainer, same seeds); delete {link} and rerun")
+    link.symlink_to(target, target_is_directory=True)
+    log(f"[{method}] is the {target} run (same trainer, same seeds): {link} -> {target}/")
+
+
 def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=print) -> None:
-    """Train each method (skipping finished runs, resuming stopped ones)."""
+    """Train each method (skipping finished runs, resuming stopped ones); a method of
+    `SAME_RUN` trains its twin and links to it."""
     from artjax import runner, teachers
 
     for m in methods:
+        if m in SAME_RUN:
+            run_methods(base, [SAME_RUN[m]], out, log)
+            _link_same_run(out, m, log)
+            continue
         cfg = method_config(base, m, out)
         run_dir = Path(cfg.out)
         done = teachers.is_complete(run_dir)
@@ -74,20 +105,34 @@ def _check_same_config(cfg, run_dir: Path, finished: bool = False) -> None:
 
 
 def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: int = 777):
-    """Mean return of the teacher a method advises from, on the student's task."""
+    """Mean return of the teacher a method advises from, on the student's task. Kept in
+    the teacher's directory (`teacher_eval.json`, per task, episodes and seed), so the
+    figures that share a teacher (Fig. 3, 5 and 12) evaluate it once."""
     import envs
     from artjax import evaluate, teachers
 
     teacher = teachers.resolve(replace(cfg, method=method))
+    cache = Path(teacher.run_dir) / "teacher_eval.json"
+    key = f"{cfg.task}/{episodes}/{seed}"
+    try:
+        known = json.loads(cache.read_text()) if cache.exists() else {}
+    except ValueError:
+        known = {}
+    latest = Path(teacher.run_dir) / "checkpoints" / "LATEST"
+    fresh = not latest.exists() or cache.stat().st_mtime >= latest.stat().st_mtime \
+        if cache.exists() else False
+    if key in known and fresh:
+        return float(known[key]), teacher.run_dir
     env = envs.make(cfg.env)
-
-    def policy(key, obs, mask):
-        logits, _ = teacher.network.apply(teacher.params, obs, mask)
-        return jax.random.categorical(key, logits)
-
-    stats = evaluate.evaluate_policy(env, env.task(cfg.task), policy, jax.random.PRNGKey(seed),
-                                     episodes)
-    return float(np.mean(stats["episode_return"])), teacher.run_dir
+    stats = evaluate.evaluate_policy(env, env.task(cfg.task), evaluate.sampler(teacher.network),
+                                     jax.random.PRNGKey(seed), episodes,
+                                     policy_params=teacher.params)
+    value = float(np.mean(stats["episode_return"]))
+    known[key] = value
+    tmp = cache.with_suffix(".tmp")
+    tmp.write_text(json.dumps(known, indent=1))
+    tmp.replace(cache)
+    return value, teacher.run_dir
 
 
 def _art_lines(run_dir: Path, label: str = "ART") -> list[str]:

@@ -218,3 +218,26 @@ def test_binarized_targets_are_event_indicators():
     binary = methods.ART(env, replace(cfg, reward_model=replace(cfg.reward_model, binarize=True)),
                          teacher, env.task("source"))
     np.testing.assert_array_equal(binary._targets(r), [0.0, 1.0, 0.0, 1.0])
+
+
+def test_the_random_baseline_is_the_no_advice_run_trained_once(tmp_path):
+    """`random` (a randomly initialised student, no advice) is the no-advice trainer with
+    the same seeds: in a compare directory it links to `no_advice/` instead of training
+    the same run twice."""
+    out = tmp_path / "cmp"
+    base = tiny_config(out)
+    logs = []
+    compare.run_methods(base, ["random"], out, log=logs.append)
+    assert (out / "random").is_symlink() and teachers.is_complete(out / "no_advice")
+    alone = tiny_config(tmp_path / "random_alone", method="random")
+    runner.run(alone, progress=False)
+    assert _rows(out / "random") == [
+        {**r, "method": "no_advice"} if "method" in r else r
+        for r in _rows(tmp_path / "random_alone")]
+    logs.clear()
+    compare.run_methods(base, ["no_advice", "random"], out, log=logs.append)
+    assert all("finished earlier" in line or "no_advice run" in line for line in logs), logs
+    (out / "random").unlink()
+    (out / "random").mkdir()
+    with pytest.raises(runner.RunError, match="not a link"):
+        compare.run_methods(base, ["random"], out, log=lambda s: None)
