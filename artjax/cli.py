@@ -32,31 +32,52 @@ ALIASES = {"fig7": "fig6", "fig4": "fig3"}  # parts drawn by another part's runs
 # one measured in benchmarks/RESULTS.md (300k student steps, 1M-step teachers).
 SCALES = {
     # `devices`: the seeds of a run split over this many (host) devices; 2 uses both cores.
-    "cpu": {"episodes": 200, "reference_episodes": 100, "seeds": 5, "devices": 2,
+    # "cpu" is `make reproduce`'s: the whole job in under an hour on 2 cores, teachers
+    # included (benchmarks/RESULTS.md). Its schedules are the presets' scaled to its budgets:
+    # - USAR (1M student steps, 3M-step teachers): the preset's burn-in and its three
+    #   adaptations from 100k, advice to the cut-off at 800k with p ~ 0.19 there (the
+    #   preset's p at its 1.2M cut-off), TTI 35 (the paper's 150 x 7M scaled to 1M is 21).
+    # - Skiing (host emulators, about 3k agent steps/s here): 2 seeds x 100k steps (the
+    #   unadvised students reach 90% of the ideal teacher's return by about 90k), 200k-step
+    #   teachers (every gate by about 125k); its schedule (100k burn-in, advice to 2M, TTI
+    #   500) scaled: p = 1 for 15k steps, ADR to p ~ 0.14 (the paper's p at 2M) at the 83k
+    #   cut-off, one adaptation at 16.8k (the authors' trigger, every 2 updates of 4192) of
+    #   TTI 20, D_T half the authors' 41,920 steps.
+    # - USAR 10 rubble (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from 100k), at
+    #   300k steps x 20 members: advice to 0 at 240k, one adaptation (at 106k) of TTI 25.
+    # - Teachers' evaluations (Fig. 3/5/12 tables) 100 episodes, Skiing's 30 (1500-step
+    #   episodes on the emulators); the authors' policies 50 episodes each.
+    "cpu": {"episodes": 100, "skiing_episodes": 30, "reference_episodes": 50, "seeds": 5,
+            "devices": 2,
             "navigation_steps": 300_000,
-            "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
+            "usar_steps": 1_000_000, "usar_teacher_steps": 3_000_000,
             "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
-            "skiing_steps": 150_000, "skiing_teacher_steps": 250_000, "skiing_seeds": 2,
-            "usar10_steps": 500_000, "usar10_teacher_steps": 3_000_000,
+            "skiing_steps": 100_000, "skiing_teacher_steps": 200_000, "skiing_seeds": 2,
+            "usar10_steps": 300_000, "usar10_teacher_steps": 3_000_000,
             "sweep_episodes": 1000,
-            # Skiing (host emulators, about 3k agent steps/s here): 2 seeds, 150k steps
-            # (unadvised students reach 90% of the ideal teacher's return by about 90k),
-            # teachers 250k (every gate by about 125k). Its schedule (100k burn-in, advice
-            # to 2M, TTI 500) scaled to 150k steps: p = 1 for 15k steps, ADR 0.999982 to
-            # p ~ 0.14 at a 125k cut-off (the paper's p at 2M), one adaptation after
-            # 16.8k steps with TTI 25.
-            # USAR 10 rubble's (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from
-            # 100k) scaled to 500k steps and 20 members: advice to 0 at 400k, one
-            # adaptation (at 106k) of TTI 40.
-            # USAR's adaptations (TTI 150 x 8192 steps, 3 rounds) scaled as its student
-            # budget (1.5M of the paper's 7M): TTI 50. Skiing steps emulators on the host,
-            # whose pool serves one device.
-            "overrides": {"skiing": {"advice.burn_in": 15_000, "advice.adr": 0.999982,
-                                     "advice.cutoff": 125_000, "adapt.start": 15_000,
-                                     "adapt.iterations": 25, "devices": 1},
-                          "usar": {"adapt.iterations": 50},
-                          "usar10": {"advice.ads": 1.25e-6, "advice.cutoff": 400_000,
-                                     "adapt.window": 10_000, "adapt.iterations": 40}}},
+            "overrides": {"skiing": {"advice.burn_in": 15_000, "advice.adr": 0.99997109,
+                                     "advice.cutoff": 83_000, "adapt.start": 15_000,
+                                     "adapt.iterations": 20,
+                                     "reward_model.teacher_steps": 20_960, "devices": 1},
+                          "usar": {"advice.cutoff": 800_000, "advice.adr": 0.9999976,
+                                   "adapt.iterations": 35},
+                          "usar10": {"advice.ads": 2.08e-6, "advice.cutoff": 240_000,
+                                     "adapt.window": 10_000, "adapt.iterations": 25}}},
+    # The scale of the previous `make reproduce` (about two hours on 2 cores): 1.5M-step
+    # USAR students with TTI 50, Skiing 2 seeds x 150k, USAR 10 rubble 500k steps.
+    "cpu-long": {"episodes": 200, "reference_episodes": 100, "seeds": 5, "devices": 2,
+                 "navigation_steps": 300_000,
+                 "usar_steps": 1_500_000, "usar_teacher_steps": 3_000_000,
+                 "pacman_steps": 300_000, "pacman_teacher_steps": 1_000_000,
+                 "skiing_steps": 150_000, "skiing_teacher_steps": 250_000, "skiing_seeds": 2,
+                 "usar10_steps": 500_000, "usar10_teacher_steps": 3_000_000,
+                 "sweep_episodes": 1000,
+                 "overrides": {"skiing": {"advice.burn_in": 15_000, "advice.adr": 0.999982,
+                                          "advice.cutoff": 125_000, "adapt.start": 15_000,
+                                          "adapt.iterations": 25, "devices": 1},
+                               "usar": {"adapt.iterations": 50},
+                               "usar10": {"advice.ads": 1.25e-6, "advice.cutoff": 400_000,
+                                          "adapt.window": 10_000, "adapt.iterations": 40}}},
     "paper": {"episodes": 1000, "seeds": 5, "navigation_steps": 300_000,
               "usar_steps": 7_000_000, "usar_teacher_steps": 7_000_000,
               "pacman_steps": 1_000_000, "pacman_teacher_steps": 1_000_000,
@@ -187,7 +208,8 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
     compare.run_methods(C.validate(base), methods, where,
                         log=lambda s: print(f"[{part}/{env}] {s}", flush=True))
     figure, advice_figure, table = names
-    compare.report(base, methods, where, episodes=scale["episodes"], figure=figure,
+    compare.report(base, methods, where, episodes=scale.get(f"{env}_episodes",
+                                                            scale["episodes"]), figure=figure,
                    advice_figure=advice_figure, table=table)
 
 

@@ -212,6 +212,11 @@ class RunConfig:
     total_steps: int = 300_000
     chunk_updates: int = 10
     checkpoint_every: int = 1
+    # ... but no sooner than this many seconds after the previous checkpoint (0: no limit).
+    # A save of a whole vmapped state costs 0.2-0.6 s here, against a few tenths of a second
+    # per chunk for a small env: saving every chunk cost navigation's ART a third of its
+    # time. The last chunk, Ctrl-C and a non-finite loss always save.
+    checkpoint_min_interval_s: float = 30.0
     out: str = "runs/run"
     ppo: PPOConfig = field(default_factory=PPOConfig)
     advice: AdviceConfig = field(default_factory=AdviceConfig)
@@ -229,11 +234,13 @@ class RunConfig:
     # seed of the first task, then the second's ...), each member trained on its own task's
     # params. Empty: the run trains `task` alone. When set, `task` must be one of them.
     sweep_tasks: tuple[str, ...] = ()
-    # How a device runs its members: "vmap" (vectorised: the fast way on an accelerator),
-    # "map" (one after another in a loop: on the CPU as fast, measured, and each member's
-    # result then does not depend on how many members share its device, so sharding over
-    # devices and processes is bit-exact), "auto" (map on the CPU, except for envs stepped
-    # on the host, whose one batched callback per step needs vmap; vmap elsewhere).
+    # How a device runs its members: "vmap" (vectorised), or "map" (one after another in a
+    # loop: each member's result then does not depend on how many members share its
+    # device, so sharding over devices and processes is bit-exact; vmapped members agree
+    # across device counts only up to float rounding, which grows over many gradient
+    # steps). "auto" is vmap: on this 2-core CPU map ran at half vmap's speed for the
+    # USAR, Pacman and navigation presets (benchmarks/RESULTS.md), and an env stepped on
+    # the host needs vmap's one batched callback per step.
     member_loop: str = "auto"
 
     @property
@@ -381,6 +388,9 @@ def validate(cfg: RunConfig) -> RunConfig:
     for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
+    if not cfg.checkpoint_min_interval_s >= 0:
+        raise ConfigError("checkpoint_min_interval_s: must be >= 0 seconds (0: save every "
+                          f"checkpoint_every chunks), got {cfg.checkpoint_min_interval_s}")
     p = cfg.ppo
     _validate_ppo(p, "ppo.")
     if cfg.total_steps < p.batch_size:

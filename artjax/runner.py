@@ -73,11 +73,10 @@ def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 
 
 def member_loop(cfg: config_lib.RunConfig, env) -> str:
     """`cfg.member_loop` with "auto" resolved (see RunConfig): "vmap" or "map"."""
-    if cfg.member_loop != "auto":
-        return cfg.member_loop
-    if hasattr(env, "host_state") or jax.default_backend() != "cpu":
-        return "vmap"
-    return "map"
+    if cfg.member_loop == "map" and hasattr(env, "host_state"):
+        raise RunError(f"member_loop: {cfg.env} steps host emulators in one batched callback "
+                       "per step; use vmap (or auto)")
+    return "vmap" if cfg.member_loop == "auto" else cfg.member_loop
 
 
 def over_members(fn, env_params, sweep_params, devices: int, loop: str = "vmap"):
@@ -424,6 +423,19 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                     members=len(labels)) if progress else None)
     done_at_start = start_chunk * steps_per_chunk
     last_saved = start_chunk
+    saved_at = time.monotonic()
+
+    def save_current():
+        """The last completed chunk's state (a chunk in flight is discarded), unless saved."""
+        nonlocal last_saved, saved_at
+        state, host_snapshot = current
+        chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+        if chunks_done > last_saved:
+            ckpts.save(state, chunks_done, host_snapshot)
+            last_saved, saved_at = chunks_done, time.monotonic()
+        timing.write()
+        return chunks_done
+
     try:
         with open(metrics_path, "a") as mf:
             for chunk in range(start_chunk, trainer.num_chunks):
@@ -432,7 +444,11 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                 new_state, metrics = chunk_fn(state, plan)
                 metrics = parallel.trim(jax.device_get(metrics), len(labels))
                 timing.add_chunk(plan, time.perf_counter() - t0)
-                _check_finite(metrics, labels, chunk * cfg.chunk_updates)
+                try:
+                    _check_finite(metrics, labels, chunk * cfg.chunk_updates)
+                except RunError:
+                    save_current()  # the last good state, for a look or a changed config
+                    raise
                 current = (new_state, host.capture(new_state) if host is not None else None)
                 state = new_state
                 for row in _rows(metrics, labels, chunk * cfg.chunk_updates,
@@ -440,22 +456,17 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                     mf.write(json.dumps(row) + "\n")
                 mf.flush()
                 done = chunk + 1
-                if done % cfg.checkpoint_every == 0 or done == trainer.num_chunks:
-                    ckpts.save(current[0], done, current[1])
-                    last_saved = done
-                    timing.write()
+                due = (done % cfg.checkpoint_every == 0 and time.monotonic() - saved_at
+                       >= cfg.checkpoint_min_interval_s)
+                if due or done == trainer.num_chunks:
+                    save_current()
                 if bar:
                     ret = np.nanmean(np.asarray(metrics["return_mean"])[:, -1]) if np.isfinite(
                         np.asarray(metrics["return_mean"])[:, -1]).any() else None
                     bar.show(done * steps_per_chunk, done_at_start, ret,
                              final=done == trainer.num_chunks)
     except KeyboardInterrupt:
-        # The last completed chunk's state (a chunk in flight is discarded).
-        state, host_snapshot = current
-        chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
-        if chunks_done > last_saved:
-            ckpts.save(state, chunks_done, host_snapshot)
-        timing.write()
+        chunks_done = save_current()
         log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
             f"--resume {run_dir}")
         raise

@@ -11,7 +11,8 @@ def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
     base = C.preset("navigation")
     ppo = replace(base.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
                   network=C.NetworkConfig(kind="objects", hidden=(16,)))
-    cfg = replace(base, seeds=2, total_steps=8 * 16 * 8, chunk_updates=2, out=str(out), ppo=ppo)
+    cfg = replace(base, seeds=2, total_steps=8 * 16 * 8, chunk_updates=2, out=str(out), ppo=ppo,
+                  checkpoint_min_interval_s=0.0)  # every chunk: the tests count them
     return C.validate(replace(cfg, **run))
 
 

@@ -124,7 +124,8 @@ base = C.preset("pacman")
 out = {}
 for name, seeds, seed, devices in (("one", 3, 0, 1), ("two", 3, 0, 2), ("alone", 1, 2, 1)):
     cfg = C.validate(replace(base, seeds=seeds, seed=seed, total_steps=1000 * 6,
-                             chunk_updates=3, devices=devices, out=f"{sys.argv[1]}/{name}"))
+                             chunk_updates=3, devices=devices, member_loop="map",
+                             out=f"{sys.argv[1]}/{name}"))
     state, _ = runner.run(cfg, progress=False)
     leaf = np.asarray(jax.tree.leaves(state.params)[0])
     out[name] = leaf[:seeds].reshape(seeds, -1)[:, :64].tolist()
@@ -133,8 +134,8 @@ print(json.dumps(out))
 
 
 def test_runs_are_bit_exact_whatever_the_devices(tmp_path):
-    """The runner's member loop on the CPU ("auto": one member after another) makes a
-    member's result independent of how many share its device: 3 seeds on 1 device, on 2
+    """The "map" member loop (one member after another) makes a member's result
+    independent of how many share its device: 3 seeds on 1 device, on 2
     devices (padded to 4), and seed 2 trained alone give the same parameters, to the bit."""
     env = {**os.environ, "XLA_FLAGS": f"{parallel.FLAG}=2", "PYTHONPATH": str(ROOT)}
     res = subprocess.run([sys.executable, "-c", RUNNER_SCRIPT, str(tmp_path)],

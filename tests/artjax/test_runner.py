@@ -125,3 +125,29 @@ def test_resumed_run_keeps_going_with_jax(tmp_path):
     runner.run(tiny_config(out, total_steps=128 * 2), progress=False)
     cfg, trainer, env, state = runner.load_run(out)
     assert jax.tree.leaves(state.params)[0].shape[0] == 2
+
+
+def test_checkpoints_wait_for_their_minimum_interval_but_the_last_chunk_always_saves(tmp_path):
+    out = tmp_path / "run"
+    runner.run(tiny_config(out, checkpoint_min_interval_s=3600.0), progress=False)
+    kept = sorted(p.name for p in (out / "checkpoints").glob("chunk_*"))
+    assert kept == ["chunk_000004"]  # none of chunks 1-3 (within the hour), the last one
+
+
+def test_a_non_finite_loss_keeps_the_last_good_state_however_long_ago_it_was_saved(
+        tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    cfg = tiny_config(out, checkpoint_min_interval_s=3600.0)
+    real = runner._check_finite
+    calls = {"n": 0}
+
+    def third_chunk_diverges(metrics, labels, first_update):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise runner.RunError("non-finite loss (simulated)")
+        return real(metrics, labels, first_update)
+
+    monkeypatch.setattr(runner, "_check_finite", third_chunk_diverges)
+    with pytest.raises(runner.RunError, match="simulated"):
+        runner.run(cfg, progress=False)
+    assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"

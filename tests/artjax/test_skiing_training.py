@@ -28,7 +28,7 @@ def tiny_skiing(out, **run) -> C.RunConfig:
     ppo = replace(base.ppo, num_envs=2, rollout_length=32, minibatch_size=32, num_epochs=1,
                   network=C.NetworkConfig(kind="mlp", hidden=(16,)))
     cfg = replace(base, method="no_advice", task="target", seeds=1, total_steps=2 * 32 * 4,
-                  chunk_updates=1, out=str(out), ppo=ppo)
+                  chunk_updates=1, out=str(out), ppo=ppo, checkpoint_min_interval_s=0.0)
     return C.validate(replace(cfg, **run))
 
 
