@@ -550,11 +550,18 @@ def load_run(run_dir: str | Path, host_state: bool = False):
                if cfg.method in teachers.ADVISING else None)
     trainer = make_train(env, cfg, teacher)
     count = RunFiles.process_count(run_dir)
+    first_device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     parts = []
     for index in range(count):  # a multi-process run: every process's slice, in order
         layout = (index, count)
         init = over_members(trainer.init, env_params, member_params(env, cfg, layout), 1)
-        abstract = jax.eval_shape(init, seed_keys(cfg, layout))
+        # Onto this process's first device whatever the devices the run was sharded over:
+        # a reader (evaluate, a teacher, the tables) may have fewer, and a state left
+        # sharded over host devices makes every later computation on it a cross-device
+        # program, whose collectives abort the process when one device waits > 40 s.
+        abstract = jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=first_device),
+            jax.eval_shape(init, seed_keys(cfg, layout)))
         ckpts = Checkpoints(run_dir, sub=RunFiles(run_dir, layout).checkpoint_sub)
         state = ckpts.restore(abstract)
         host = host_lib.HostState.of(env, abstract) if host_state else None

@@ -41,11 +41,10 @@ def model_tables(run_dir: Path, obs: np.ndarray) -> tuple[list, list]:
     _, trainer, _, state = runner.load_run(run_dir)
     art = trainer.method
     seeds = jax.tree.leaves(state.params)[0].shape[0]
-    obs = jnp.asarray(obs)
     actions = jnp.arange(trainer.env.num_actions)
 
     @jax.jit
-    def tables(ms):
+    def tables(ms, obs):  # obs an argument: as a constant XLA spent seconds folding it
         def at(a):
             act = jnp.full((obs.shape[0],), a, jnp.int32)
             m = art.reward_net.apply(ms.m_params, obs, act)
@@ -56,7 +55,7 @@ def model_tables(run_dir: Path, obs: np.ndarray) -> tuple[list, list]:
 
     m_tabs, me_tabs = [], []
     for i in range(seeds):
-        m, me = tables(jax.tree.map(lambda x, i=i: x[i], state.method_state))
+        m, me = tables(jax.tree.map(lambda x, i=i: x[i], state.method_state), obs)
         m_tabs.append(np.asarray(m))
         me_tabs.append(np.asarray(me))
     return m_tabs, me_tabs

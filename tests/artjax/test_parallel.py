@@ -111,6 +111,19 @@ def test_train_on_two_devices_writes_the_single_device_metrics(tmp_path):
             b["seed"], b["update"], b["episodes"], b["return_mean"])
         assert a["entropy"] == pytest.approx(b["entropy"], rel=1e-5)  # a diagnostic mean
 
+    # A reader with one device (this process: evaluate, the tables, a teacher) loads the
+    # run saved over two, onto its one device, and plays it.
+    import jax
+
+    from artjax import evaluate, runner
+
+    assert jax.device_count() == 1
+    _, _, _, state = runner.load_run(tmp_path / "d2")
+    leaf = jax.tree.leaves(state.params)[0]
+    assert leaf.shape[0] == 4 and len(leaf.sharding.device_set) == 1  # 3 seeds + padding
+    result = evaluate.evaluate_run(tmp_path / "d2", episodes=4)
+    assert sorted(result["per_seed"]) == ["0", "1", "2"]
+
 
 RUNNER_SCRIPT = r"""
 import json, sys
