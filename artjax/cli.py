@@ -188,10 +188,28 @@ def cmd_reproduce(args) -> int:
         print(f"not available yet: {', '.join(missing)}")
     from artjax import report
 
-    path = report.write(out, args.scale, not_available=PLANNED, timings=timings)
+    path = report.write(out, args.scale, not_available=PLANNED,
+                        timings=_add_timings(out / "reproduce_times.json", timings))
     print(f"wrote {path}")
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _add_timings(path: Path, timings: dict[str, float]) -> dict[str, dict]:
+    """Each part's wall time summed over the reproduce invocations that wrote `out` (a
+    resumed job's parts are not reported as the seconds their rerun took to skip them)."""
+    import json
+
+    try:
+        known = json.loads(path.read_text()) if path.exists() else {}
+    except ValueError:
+        known = {}
+    for part, seconds in timings.items():
+        entry = known.setdefault(part, {"seconds": 0.0, "invocations": 0})
+        entry["seconds"] += seconds
+        entry["invocations"] += 1
+    path.write_text(json.dumps(known, indent=1) + "\n")
+    return known
 
 
 def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out: Path,

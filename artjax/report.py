@@ -282,8 +282,13 @@ def write(out: Path, scale: str = "cpu", not_available=(), timings: dict | None 
              "percentile bootstrap CIs unless stated; the aggregate uses interquartile means "
              "with stratified bootstrap CIs.", ""]
     if timings:
-        parts += ["| part | wall time (s) |", "|---|---|"]
-        parts += [f"| {p} | {t:.0f} |" for p, t in timings.items()] + [""]
+        parts += ["Wall time per part, summed over the `artjax reproduce` invocations that "
+                  "wrote this directory (a rerun skips finished runs in seconds):", "",
+                  "| part | wall time (s) | invocations |", "|---|---|---|"]
+        for p, t in timings.items():
+            seconds, count = (t["seconds"], t["invocations"]) if isinstance(t, dict) else (t, 1)
+            parts.append(f"| {p} | {seconds:.0f} | {count} |")
+        parts.append("")
     if not_available:
         parts += [f"Not available yet (their issues have not landed): "
                   f"{', '.join(not_available)}.", ""]

@@ -1,6 +1,8 @@
 """A tiny-scale `artjax reproduce` of two parts: the files it promises, the report, and a
 rerun that skips what finished."""
 
+import json
+
 import pytest
 
 from artjax import cli, table_d
@@ -42,6 +44,9 @@ def test_tiny_reproduce_writes_its_parts_and_skips_them_on_a_rerun(tmp_path, mon
     assert cli.cmd_reproduce(Args(out)) == 0
     log = capsys.readouterr().out
     assert log.count("finished earlier") == 2
+    times = json.loads((out / "reproduce_times.json").read_text())
+    assert times["fig12"]["invocations"] == 2 and times["fig12"]["seconds"] > 0
+    assert "| fig12 |" in (out / "REPORT.md").read_text()  # the sum over both invocations
 
 
 def _small(measure):
