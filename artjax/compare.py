@@ -119,8 +119,8 @@ def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: 
     except ValueError:
         known = {}
     latest = Path(teacher.run_dir) / "checkpoints" / "LATEST"
-    fresh = not latest.exists() or cache.stat().st_mtime >= latest.stat().st_mtime \
-        if cache.exists() else False
+    fresh = cache.exists() and (not latest.exists()
+                                or cache.stat().st_mtime >= latest.stat().st_mtime)
     if key in known and fresh:
         return float(known[key]), teacher.run_dir
     env = envs.make(cfg.env)
