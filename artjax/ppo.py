@@ -20,6 +20,7 @@ import optax
 
 from artjax.config import PPOConfig
 from artjax.networks import ActorCritic
+from envs.core import first_half
 
 
 class Transition(NamedTuple):
@@ -58,6 +59,18 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(lr, eps=1e-5))
 
 
+class _Acted(NamedTuple):
+    """The policy's half of a rollout step: what it saw and what it did."""
+
+    obs: jax.Array
+    mask: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    logits: jax.Array
+    value: jax.Array
+    advised: jax.Array
+
+
 def rollout(
     env,
     env_params,
@@ -70,6 +83,7 @@ def rollout(
     length: int,
     action_fn: Callable | None = None,
     reward_fn: Callable | None = None,
+    pipelined: bool | None = None,
 ):
     """Collect `length` steps from a batch of envs. Returns `(carry, transitions, last_obs)`.
 
@@ -80,12 +94,39 @@ def rollout(
     `reward_fn(transition_reward, obs, action, next_obs, info) -> reward` may reshape it
     (`info` is the env's, with `terminated` and `truncated` added; `info["final_obs"]` is
     the true next observation where `next_obs` is already a reset one).
+
+    `pipelined` (default: the env's `pipelined`, i.e. Skiing's emulators) steps the batch
+    as two half-batches in turn, so that one half emulates on the host while the policy and
+    the env's JAX code run for the other (`_rollout_pipelined`).
     """
     num_envs = obs.shape[0]
+    if pipelined is None:
+        pipelined = bool(getattr(env, "pipelined", False))
+    if pipelined and num_envs >= 2:
+        return _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask,
+                                  key, length, action_fn, reward_fn)
+    act, record = _step_parts(policy, value_fn, action_fn, reward_fn)
 
     def one_step(carry, xs):
         k, step = xs
         env_state, obs, mask = carry
+        acted, k_env = act(k, step, obs, mask)
+        out = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, num_envs), env_state, acted.action, env_params
+        )
+        return record(acted, out)
+
+    carry, traj = jax.lax.scan(
+        one_step, (env_state, obs, mask), (jax.random.split(key, length), jnp.arange(length))
+    )
+    return carry, traj
+
+
+def _step_parts(policy, value_fn, action_fn, reward_fn):
+    """`act(key, step, obs, mask) -> (_Acted, env key)` and `record(acted, env outputs) ->
+    ((env_state, next_obs, next_mask), Transition)`: a rollout step around the env step."""
+
+    def act(k, step, obs, mask):
         k_act, k_env, k_adv = jax.random.split(k, 3)
         logits, value = policy(obs, mask)
         sampled = jax.random.categorical(k_act, logits)
@@ -93,28 +134,95 @@ def rollout(
         if action_fn is None:
             action = sampled
             log_prob = jnp.take_along_axis(logp_all, action[:, None], axis=1)[:, 0]
-            advised = jnp.zeros((num_envs,), bool)
+            advised = jnp.zeros((obs.shape[0],), bool)
         else:
             action, log_prob, advised = action_fn(k_adv, obs, mask, logits, sampled, step)
-        next_obs, env_state, reward, term, trunc, info = jax.vmap(
-            env.step, in_axes=(0, 0, 0, None)
-        )(jax.random.split(k_env, num_envs), env_state, action, env_params)
+        return _Acted(obs, mask, action, log_prob, logits, value, advised), k_env
+
+    def record(acted: _Acted, out):
+        next_obs, env_state, reward, term, trunc, info = out
         bootstrap = jnp.where(trunc, value_fn(info["final_obs"]), 0.0)
         if reward_fn is not None:
             info = {**info, "terminated": term, "truncated": trunc}
-            reward = reward_fn(reward, obs, action, next_obs, info)
+            reward = reward_fn(reward, acted.obs, acted.action, next_obs, info)
         tr = Transition(
-            obs=obs, mask=mask, action=action, log_prob=log_prob, logits=logits, value=value,
-            reward=reward, terminated=term, truncated=trunc, bootstrap_value=bootstrap,
-            episode_done=info["episode_done"], episode_return=info["episode_return"],
-            episode_length=info["episode_length"], advised=advised,
+            obs=acted.obs, mask=acted.mask, action=acted.action, log_prob=acted.log_prob,
+            logits=acted.logits, value=acted.value, reward=reward, terminated=term,
+            truncated=trunc, bootstrap_value=bootstrap, episode_done=info["episode_done"],
+            episode_return=info["episode_return"], episode_length=info["episode_length"],
+            advised=acted.advised,
         )
         return (env_state, next_obs, info["action_mask"]), tr
 
-    carry, traj = jax.lax.scan(
-        one_step, (env_state, obs, mask), (jax.random.split(key, length), jnp.arange(length))
+    return act, record
+
+
+def _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask, key, length,
+                       action_fn, reward_fn):
+    """`rollout` with the batch split into halves A and B stepped in turn.
+
+    Each step's order: B acts and its env step starts (`env.step_begin`: for Skiing the
+    emulators get B's frames and the call returns), A's step finishes (waiting for A's
+    emulators), A acts on its new observation and starts its next step, B's step finishes.
+    So the host emulates one half while the JAX side works on the other; the order is forced
+    by data alone (each finish takes the other half's `pending_token`). Each half draws its
+    own keys (the step key split in two), so the trajectories differ from `rollout`'s
+    unpipelined ones, and the same key gives the same trajectories. With an env that is not
+    pipelined (pure JAX) it computes the same as two half-batch rollouts, only slower.
+    """
+    n = obs.shape[0]
+    n_a = first_half(n)  # Skiing gives each half its own emulator workers
+    act, record = _step_parts(policy, value_fn, action_fn, reward_fn)
+    begin_v = jax.vmap(env.step_begin, in_axes=(0, 0, 0, None))
+    finish_v = jax.vmap(env.step_finish, in_axes=(0, None, None))
+
+    def begin(k_env, state, action):
+        return begin_v(jax.random.split(k_env, action.shape[0]), state, action, env_params)
+
+    def finish(pending, after_pending):
+        after = jnp.min(jax.vmap(env.pending_token)(after_pending))
+        return finish_v(pending, env_params, after)
+
+    def part(tree, lo, hi):
+        return jax.tree.map(lambda x: x[lo:hi], tree)
+
+    keys = jax.vmap(jax.random.split)(jax.random.split(key, length))  # (length, 2): A, B
+    steps = jnp.arange(length)
+    st_a, st_b = part(env_state, 0, n_a), part(env_state, n_a, n)
+    acted_a, k_env = act(keys[0, 0], steps[0], obs[:n_a], mask[:n_a])
+    pend_a = begin(k_env, st_a, acted_a.action)
+
+    def step_pair(pend_a, acted_a, st_b, obs_b, mask_b, k_b, k_a_next, t, last):
+        acted_b, k_env_b = act(k_b, t, obs_b, mask_b)
+        pend_b = begin(k_env_b, st_b, acted_b.action)
+        (st_a, obs_a, mask_a), tr_a = record(acted_a, finish(pend_a, pend_b))
+        if last:  # the rollout's last step: A starts nothing more
+            (st_b, obs_b, mask_b), tr_b = record(acted_b, finish(pend_b, pend_b))
+            return (st_a, obs_a, mask_a, st_b, obs_b, mask_b), (tr_a, tr_b)
+        acted_a, k_env_a = act(k_a_next, t + 1, obs_a, mask_a)
+        pend_a = begin(k_env_a, st_a, acted_a.action)
+        (st_b, obs_b, mask_b), tr_b = record(acted_b, finish(pend_b, pend_a))
+        return (pend_a, acted_a, st_b, obs_b, mask_b), (tr_a, tr_b)
+
+    def body(carry, xs):
+        (k_b, k_a_next), t = xs
+        return step_pair(*carry, k_b, k_a_next, t, last=False)
+
+    carry = (pend_a, acted_a, st_b, obs[n_a:], mask[n_a:])
+    carry, (tr_a, tr_b) = jax.lax.scan(
+        body, carry, ((keys[:-1, 1], keys[1:, 0]), steps[:-1])
     )
-    return carry, traj
+    (st_a, obs_a, mask_a, st_b, obs_b, mask_b), (last_a, last_b) = step_pair(
+        *carry, keys[-1, 1], None, steps[-1], last=True
+    )
+
+    def join_time(tr, last):
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), tr, last)
+
+    tr_a, tr_b = join_time(tr_a, last_a), join_time(tr_b, last_b)
+    traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), tr_a, tr_b)
+    state = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), st_a, st_b)
+    return (state, jnp.concatenate([obs_a, obs_b]), jnp.concatenate([mask_a, mask_b])), traj
 
 
 def gae(

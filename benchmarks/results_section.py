@@ -203,15 +203,23 @@ def art_rows(part: dict) -> tuple[list[str], dict]:
 
 
 def skiing_rows(part: dict) -> list[str]:
-    rows = [[r["workers"], _f(r.get("rollout_sps")), _f(r.get("loop_sps")),
+    def speed_up(cells):
+        return next((v for k, v in cells.items() if k.startswith("speed-up")), "-")
+
+    rows = [[r["workers"], r.get("rollout", "plain"), _f(r.get("rollout_sps")),
+             _f(r.get("loop_sps")),
              _f(None if r.get("overhead") is None else 100 * r["overhead"], "{:+.1f}%"),
-             r["cells"].get("speed-up vs 1 worker (rollout / loop)", "-")]
+             speed_up(r["cells"]), r["cells"].get("rollout step: host + outside (ms)", "-")]
             for r in part.get("rows", [])]
     lines = [f"Command: `{part.get('command', '')}` ({part.get('header', '')}). Overhead: the "
-             "jitted rollout (JAX policy, the emulators behind `pure_callback`) against the same "
-             "frames stepped from a Python loop.", ""]
-    lines += _table(["workers", "jitted rollout (agent steps/s)", "Python loop, same frames",
-                     "callback overhead", "speed-up vs 1 worker (rollout / loop)"], rows)
+             "jitted PPO rollout (JAX policy, the emulators behind `pure_callback`; `plain` one "
+             "host call per step, `pipelined` two half-batches in turn, one emulating while the "
+             "policy acts on the other) against the same frames stepped from a Python loop. "
+             "Speed-ups against 1 worker's plain rollout (the loop's: 1 worker's loop).", ""]
+    lines += _table(["workers", "rollout", "jitted rollout (agent steps/s)",
+                     "Python loop, same frames", "callback overhead",
+                     "speed-up vs 1 worker (rollout / loop)",
+                     "rollout step: host + outside (ms)"], rows)
     return lines
 
 

@@ -1,28 +1,33 @@
 """ALE Skiing agent steps per second: through the JAX callback vs the pool stepped directly.
 
 Two questions about the host bridge (`envs/ale_pool.py`):
-  1. What does stepping from inside a jitted rollout cost? A tiny MLP policy samples
-     actions inside one `lax.scan`, vmapped over seeds x envs, the env stepped by the
-     batched `pure_callback` (one host call per agent step). The baseline steps the same
-     pool from a Python loop with the same per-frame actions and resets (recorded from the
-     rollout), so both emulate exactly the same frames. Overhead = time ratio - 1.
-  2. Do the worker processes run in parallel? The same two measurements with 1 and 2
-     workers.
+  1. What does stepping from inside a jitted rollout cost? `artjax.ppo.rollout` (the
+     trainer's rollout) with a tiny MLP policy, vmapped over seeds, the envs stepped by
+     the batched `pure_callback`s, in two forms: `plain` (one host call per agent step for
+     the whole batch, the policy waiting for the emulators and they for it) and
+     `pipelined` (the batch as two half-batches in turn: one half emulates while the
+     policy and the env's JAX code run for the other; Skiing's default). The baseline steps
+     the same pool from a Python loop with the same per-frame actions and resets (recorded
+     from the rollout), so both emulate exactly the same frames. Overhead = time ratio - 1.
+  2. Do the worker processes run in parallel? The same measurements with 1 and 2 workers;
+     speed-ups are against 1 worker's plain rollout (the loop's against 1 worker's loop).
 
 Sticky actions are off here (frame skip 4) so the replay's frames are the actions
-repeated; the emulation cost does not depend on that. The worker counts take turns within
-every repeat (rollout, then its replay, for each count), so each ratio compares runs made
-side by side, and every ratio is the median of its per-repeat values (the steps/s columns:
-medians of the repeats). Warm-up and compile are not timed.
+repeated; the emulation cost does not depend on that. The setups take turns within every
+repeat (rollout, then its replay, for each), so each ratio compares runs made side by side,
+and every ratio is the median of its per-repeat values (the steps/s columns: medians of
+the repeats). Warm-up and compile are not timed.
 
-Where the time of a rollout step goes: `host` is the time inside the pool's step call
+Where the time of a rollout step goes: `host` is the time inside the pool's calls
 (writing the inputs, waking the workers, waiting for their emulation, reading the
-outputs), `outside` the rest of the step: the policy and the env's JAX code, and
-`pure_callback`'s own cost (its operand's `device_put`, the conversions, the hand-over
-between XLA and Python); the loop pays only the host part.
+outputs; for the pipelined rollout its submits and collects), `outside` the rest of the
+step: the policy and the env's JAX code, and `pure_callback`'s own cost (its operand's
+`device_put`, the conversions, the hand-over between XLA and Python); the loop pays only
+the host part.
 
     python benchmarks/skiing_throughput.py                    # 2 seeds x 8 envs, 1 and 2 workers
-    python benchmarks/skiing_throughput.py --seeds 2 --envs 8 --steps 500 --workers 1 2
+    python benchmarks/skiing_throughput.py --seeds 2 --envs 8 --steps 500 --workers 1 2 \
+        --rollouts plain pipelined
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
+from artjax import ppo  # noqa: E402
 from envs import skiing as sk  # noqa: E402
 
 FRAMESKIP = 4
@@ -62,28 +68,29 @@ def mlp(params, x):
     return x @ w + b
 
 
-def make_rollout(env, params, num_seeds: int, num_envs: int, num_steps: int):
+def make_rollout(env, params, num_seeds: int, num_envs: int, num_steps: int,
+                 pipelined: bool):
     """Jitted `reset(keys (S,))` and `play(keys, obs, state, weights) -> (actions, done)`:
-    the policy and the env in one scan, vmapped over seeds and envs. The reset is apart
-    from the timed scan: it creates the emulators (ALE loads a ROM, ~0.1 s each)."""
+    `artjax.ppo.rollout` (the trainer's rollout, plain or pipelined) with a small MLP
+    policy, vmapped over seeds. The reset is apart from the timed rollout: it creates the
+    emulators (ALE loads a ROM, ~0.1 s each)."""
 
     def reset_seed(key):
         return jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), params)
 
     def play_seed(key, obs, state, weights):
-        def body(carry, k):
-            obs, state = carry
-            k_act, k_env = jax.random.split(k)
-            action = jax.random.categorical(k_act, mlp(weights, obs)).astype(jnp.int32)
-            obs, state, _, _, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_env, num_envs), state, action, params
-            )
-            return (obs, state), (action, info["episode_done"])
+        def policy(o, mask):
+            return mlp(weights, o), jnp.zeros(o.shape[0], jnp.float32)
 
-        (obs, state), (actions, done) = jax.lax.scan(
-            body, (obs, state), jax.random.split(key, num_steps)
+        def value_fn(o):
+            return jnp.zeros(o.shape[0], jnp.float32)
+
+        mask = jnp.ones((num_envs, env.num_actions), bool)
+        (state, obs, _), traj = ppo.rollout(
+            env, params, policy, value_fn, state, obs, mask, key, num_steps,
+            pipelined=pipelined,
         )
-        return (obs, state), (actions, done)
+        return (obs, state), (traj.action.T, traj.episode_done.T)
 
     return jax.jit(jax.vmap(reset_seed)), jax.jit(jax.vmap(play_seed, in_axes=(0, 0, 0, None)))
 
@@ -92,10 +99,10 @@ def replay(pool, actions, done, slots, seq0, first_reset):
     """Step the pool from Python with the rollout's actions and auto-resets:
     `(seconds, last RAM)`.
 
-    `actions`, `done`: (seeds, steps, envs) as the vmapped rollout returns them."""
-    t_steps = actions.shape[1]
-    actions = actions.transpose(1, 0, 2).reshape(t_steps, -1)
-    done = done.transpose(1, 0, 2).reshape(t_steps, -1)
+    `actions`, `done`: (seeds, envs, steps) as the vmapped rollout returns them."""
+    t_steps = actions.shape[2]
+    actions = actions.transpose(2, 0, 1).reshape(t_steps, -1)
+    done = done.transpose(2, 0, 1).reshape(t_steps, -1)
     slots = slots.reshape(-1)
     seq = seq0.reshape(-1).astype(np.int64)
     frames = np.repeat(actions[..., None], FRAMESKIP, axis=-1).astype(np.int8)
@@ -120,13 +127,15 @@ def cpu_seconds(pids) -> float:
 
 
 class Setup:
-    """One pool of `num_workers` workers, its compiled rollout, and the rollout's state."""
+    """One pool of `num_workers` workers, its compiled rollout (plain or pipelined), and
+    the rollout's state."""
 
-    def __init__(self, num_workers: int, args):
-        self.workers, self.args = num_workers, args
-        self.env = envs.make("skiing", num_workers=num_workers)
+    def __init__(self, num_workers: int, pipelined: bool, args):
+        self.workers, self.pipelined, self.args = num_workers, pipelined, args
+        self.env = envs.make("skiing", num_workers=num_workers, pipeline=pipelined)
         params = sk.skiing_params(sk.TARGET_WEIGHTS, sticky_prob=0.0, frameskip=FRAMESKIP)
-        reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps)
+        reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps,
+                                        pipelined)
         self.weights = mlp_init(jax.random.key(0))
         t0 = time.perf_counter()
         self.obs, self.state = reset(self.keys(0))  # starts the workers, makes the emulators
@@ -156,7 +165,7 @@ class Setup:
         slots, seq = pool.set_states(blobs)
         py_s, ram = replay(pool, np.asarray(actions), np.asarray(done), slots, seq,
                            first_reset)
-        going = ~np.asarray(done)[:, -1].reshape(-1)  # (an ended episode shows the start)
+        going = ~np.asarray(done)[:, :, -1].reshape(-1)  # (an ended episode shows the start)
         if not np.array_equal(ram[going], np.asarray(self.state.ram).reshape(-1, 128)[going]):
             raise AssertionError("the Python replay diverged from the jitted rollout")
         row = dict(jax_s=jax_s, py_s=py_s, busy=busy, host_ms=1e3 * host_s / n,
@@ -166,8 +175,10 @@ class Setup:
 
 
 def measure_all(args) -> list[dict]:
-    """Every worker count in turn within each repeat; per-count medians and ratios."""
-    setups = [Setup(w, args) for w in args.workers]
+    """Every (worker count, rollout) setup in turn within each repeat; per-setup medians,
+    the overhead against its own Python replay and the speed-up against 1 worker's plain
+    rollout (for the loop: 1 worker's loop)."""
+    setups = [Setup(w, p, args) for w in args.workers for p in args.rollouts]
     try:
         for i in range(args.repeats):
             for st in setups:
@@ -176,11 +187,12 @@ def measure_all(args) -> list[dict]:
         for st in setups:
             st.env.close()
     n = args.seeds * args.envs * args.steps
-    base = {st.workers: st for st in setups}.get(1)
+    base = {(st.workers, st.pipelined): st for st in setups}.get((1, False))
     out = []
     for st in setups:
         med = {k: statistics.median(r[k] for r in st.rows) for k in st.rows[0]}
-        r = dict(workers=st.workers, compile_s=st.compile_s, jax_sps=n / med["jax_s"],
+        r = dict(workers=st.workers, rollout="pipelined" if st.pipelined else "plain",
+                 compile_s=st.compile_s, jax_sps=n / med["jax_s"],
                  py_sps=n / med["py_s"], busy=med["busy"], host_ms=med["host_ms"],
                  outside_ms=med["outside_ms"], loop_ms=med["loop_ms"],
                  overhead=statistics.median(x["jax_s"] / x["py_s"] - 1 for x in st.rows))
@@ -200,7 +212,10 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--rollouts", nargs="+", default=["plain", "pipelined"],
+                    choices=["plain", "pipelined"])
     args = ap.parse_args(argv)
+    args.rollouts = [r == "pipelined" for r in args.rollouts]
     load0 = os.getloadavg()[0]
     rows = measure_all(args)
     cpu = platform.processor() or platform.machine()
@@ -208,15 +223,16 @@ def main(argv=None) -> None:
           f"skip {FRAMESKIP}; median of {args.repeats}; {cpu}, jax {jax.__version__}, "
           f"{len(os.sched_getaffinity(0))} cores, load average {load0:.1f} before, "
           f"{os.getloadavg()[0]:.1f} after\n")
-    print("| workers | jitted rollout (agent steps/s) | Python loop, same frames (steps/s) "
-          "| callback overhead | speed-up vs 1 worker (rollout / loop) "
+    print("| workers | rollout | jitted rollout (agent steps/s) "
+          "| Python loop, same frames (steps/s) "
+          "| callback overhead | speed-up vs 1 worker, plain (rollout / loop) "
           "| rollout step: host + outside (ms) | loop step (ms) "
           "| worker CPU s per wall s (rollout) | compile + warm-up (s) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         speed = (f"{r['speedup_jax']:.2f}x / {r['speedup_py']:.2f}x"
                  if "speedup_jax" in r else "n/a")
-        print(f"| {r['workers']} | {r['jax_sps']:,.0f} | {r['py_sps']:,.0f} | "
+        print(f"| {r['workers']} | {r['rollout']} | {r['jax_sps']:,.0f} | {r['py_sps']:,.0f} | "
               f"{100 * r['overhead']:+.1f}% | {speed} | "
               f"{r['host_ms']:.2f} + {r['outside_ms']:.2f} | {r['loop_ms']:.2f} | "
               f"{r['busy']:.2f} | {r['compile_s']:.1f} |")

@@ -249,12 +249,17 @@ def parse_skiing(text: str) -> list[dict]:
     for ln in lines[head + 2:]:
         if not SKIING_ROW.match(ln.strip()):
             break
-        cells = [c.strip() for c in ln.strip().strip("|").split("|")]
-        rows.append({"cells": dict(zip(names, cells, strict=False)),
-                     "workers": int(cells[0]),
-                     "rollout_sps": _number(cells[1]) if len(cells) > 1 else None,
-                     "loop_sps": _number(cells[2]) if len(cells) > 2 else None,
-                     "overhead": _number(cells[3], percent=True) if len(cells) > 3 else None})
+        cells = dict(zip(names, (c.strip() for c in ln.strip().strip("|").split("|")),
+                         strict=False))
+
+        def num(prefix, percent=False, cells=cells):
+            cell = next((v for k, v in cells.items() if k.startswith(prefix)), None)
+            return None if cell is None else _number(cell, percent)
+
+        rows.append({"cells": cells, "workers": int(cells["workers"]),
+                     "rollout": cells.get("rollout", "plain"),
+                     "rollout_sps": num("jitted rollout"), "loop_sps": num("Python loop"),
+                     "overhead": num("callback overhead", percent=True)})
     return rows
 
 

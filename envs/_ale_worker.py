@@ -30,7 +30,7 @@ def shm_layout(capacity: int) -> tuple[dict[str, tuple[int, tuple[int, ...], str
         ("ram", (capacity, RAM_SIZE), "uint8"),
         ("frame_actions", (capacity, MAX_FRAMES), "int8"),  # -1 ends a row
         ("reset", (capacity,), "uint8"),  # restore the start state before the frames
-        ("active", (capacity,), "uint8"),  # slot takes part in the current command
+        ("active", (capacity,), "uint8"),  # group of the step command the slot is in (0: none)
         ("reward", (capacity,), "float32"),  # native ALE reward of the step
         ("steps", (capacity,), "int64"),  # agent steps this slot's emulator has taken
     )
@@ -92,9 +92,12 @@ class Worker:
         self.faults: dict[int, str] = {}
         self.actions = None
 
-    def _mine(self) -> np.ndarray:
+    def _mine(self, group: int | None = None) -> np.ndarray:
+        """This worker's slots taking part in a command: those of step group `group`, or
+        any marked active (allocation)."""
         active = self.v["active"][self.index :: self.num_workers]
-        return np.flatnonzero(active) * self.num_workers + self.index
+        mask = active != 0 if group is None else active == group
+        return np.flatnonzero(mask) * self.num_workers + self.index
 
     def _emulator(self, slot: int):
         ale = self.emulators.get(slot)
@@ -116,13 +119,15 @@ class Worker:
             ale.getRAM(self.v["ram"][slot])
             self.v["reward"][slot] = 0.0
 
-    def step(self) -> None:
-        """Step the active slots: the rows are read into Python lists once (iterating numpy
-        scalars per frame cost about 5% of the emulation)."""
+    def step(self, group: int) -> None:
+        """Step the slots of step group `group` (two groups may be in flight: the pool's
+        pipelined half-batches; commands run in the order they arrive). The rows are read
+        into Python lists once (iterating numpy scalars per frame cost about 5% of the
+        emulation)."""
         v = self.v
         actions = self.actions or []
         num_actions = len(actions)
-        mine = self._mine()
+        mine = self._mine(group)
         rows = v["frame_actions"][mine].tolist()
         resets = v["reset"][mine].tolist()
         ram, reward, steps = v["ram"], v["reward"], v["steps"]
@@ -195,7 +200,7 @@ def main(fd_in: int, fd_out: int, shm_name: str, capacity: int, index: int, work
         cmd = msg[0]
         try:
             if cmd == "step":
-                worker.step()
+                worker.step(msg[1])
                 out = None
             elif cmd == "allocate":
                 worker.allocate()

@@ -35,6 +35,19 @@ reorder two steps of one emulator (data dependence); a state that is stepped twi
 or a state whose slot was recycled fails with an error naming the slot instead of silently
 mixing trajectories. Allocation bumps `seq`, so a recycled slot's old owner is stale too.
 
+Pipelining
+----------
+`pool_step` is synchronous: the policy waits for the emulators, and they for it. A step can
+also go in two halves, `pool_submit` (write the inputs, send the command, return a ticket
+at once) and `pool_collect` (wait for that ticket's replies). `artjax.ppo.rollout` uses them
+to step a batch as two half-batches in turn, so one half emulates while the policy runs for
+the other (`Skiing.step_begin` / `step_finish`). At most MAX_IN_FLIGHT steps of disjoint
+slot sets are in flight; each command names its slot group (the `active` mark in shared
+memory) and the workers run commands in arrival order, so each collect reads its own
+replies. XLA orders callbacks by data alone; `pool_collect` therefore takes a token of the
+other half's submit. A step submitted and never collected (the execution failed between
+the two) is finished by the pool's next command, and its state is then stale.
+
 Determinism
 -----------
 The emulators are deterministic (ALE's sticky actions off, frame skip 1): sticky actions
@@ -55,6 +68,8 @@ workers.
 
 from __future__ import annotations
 
+import collections
+import functools
 import itertools
 import os
 import pickle
@@ -66,6 +81,7 @@ import time
 import weakref
 from multiprocessing import connection, shared_memory
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +95,24 @@ ATARI_EXTRA_HINT = "pip install 'artjax[atari]'"  # the extra that ships ale-py 
 
 _POOLS: weakref.WeakValueDictionary[int, AlePool] = weakref.WeakValueDictionary()
 _HANDLES = itertools.count(1)
-_STEP_MSG = pickle.dumps(("step",))  # pickled once: the command every host step sends
+MAX_IN_FLIGHT = 2  # host steps of disjoint slot sets a pool lets run at once
+_STEP_MSGS = {g: pickle.dumps(("step", g)) for g in range(1, MAX_IN_FLIGHT + 2)}
+
+
+def _step_msg(group: int) -> bytes:
+    """The command of a host step of slot group `group`, pickled once."""
+    return _STEP_MSGS[group]
+
+
+class _InFlight(NamedTuple):
+    """A host step submitted to the workers and not yet collected."""
+
+    ticket: int
+    group: int  # the slots' mark in the shared `active` row; the workers step that group
+    workers: tuple[int, ...]
+    idx: np.ndarray | slice  # the slots as an index into the shared rows
+    slots: np.ndarray
+    call: int  # host call number (error messages)
 
 
 class AlePoolError(RuntimeError):
@@ -156,10 +189,12 @@ class AlePool:
         self.capacity = int(max_emulators)
         self.timeout_s = float(timeout_s)
         self.handle = next(_HANDLES)
-        self.host_calls = 0  # step callbacks served (one per agent step of a batch)
+        self.host_calls = 0  # steps submitted (one per agent step of a batch; per half-batch
+        # when pipelined)
         self.host_steps = 0  # emulator steps served (batch sizes summed)
         self.allocate_calls = 0  # reset callbacks served (one per reset of a batch)
         self.host_seconds = 0.0  # wall time inside step calls (the host side of a step)
+        self.trace: list | None = None  # set to a list to record ("submit"/"collect", ticket)
         self._seq = np.zeros(self.capacity, np.int64)
         self._last_used = np.full(self.capacity, -1, np.int64)
         self._next_fresh = 0
@@ -171,7 +206,9 @@ class AlePool:
         self._closed_because: str | None = None
         self._finalizer = None
         self._pollers: dict[tuple[int, ...], select.poll] = {}
-        self._checked = None  # (key, workers, index) of the last slot set validated
+        self._checked: dict = {}  # slot-set key -> (workers, index) of recent sets validated
+        self._in_flight: collections.deque[_InFlight] = collections.deque()  # submit order
+        self._tickets = itertools.count(1)
         _POOLS[self.handle] = self
 
     # --- life cycle --------------------------------------------------------------------
@@ -236,12 +273,12 @@ class AlePool:
     # --- worker protocol ---------------------------------------------------------------
     def _send(self, worker: int, msg) -> None:
         try:
-            if msg is _STEP_MSG:
+            if isinstance(msg, bytes):  # a step command, pickled once
                 self._conns[2 * worker].send_bytes(msg)
             else:
                 self._conns[2 * worker].send(msg)
         except OSError as e:
-            name = "step" if msg is _STEP_MSG else msg[0]
+            name = "step" if isinstance(msg, bytes) else msg[0]
             self._fail(worker, name, f"its command pipe is broken ({e})")
 
     def _fail(self, worker: int, what: str, why: str):
@@ -308,6 +345,7 @@ class AlePool:
 
     def _command(self, slots: np.ndarray, msg_for, what: str) -> list:
         """Send a command to the workers owning `slots`; `msg_for(worker, their_slots)`."""
+        self._drain()  # replies arrive in command order: no step may be in flight
         owner = slots % self.num_workers
         workers = [int(w) for w in np.unique(owner)]
         for w in workers:
@@ -315,8 +353,13 @@ class AlePool:
         return self._wait(workers, what)
 
     # --- slots -------------------------------------------------------------------------
-    def allocate(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`n` emulators at the course start: `(slots, seq, ram)`, shapes (n,), (n,), (n, 128)."""
+    def allocate(self, n: int, workers=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`n` emulators at the course start: `(slots, seq, ram)`, shapes (n,), (n,), (n, 128).
+
+        `workers` (n,) optionally names the worker each emulator should live on (a fresh
+        slot `s` lives on worker `s % num_workers`; the slots skipped on the way stay
+        never-used, the first to be recycled). Recycled slots keep their worker.
+        """
         with self._lock:
             self._check_open()
             if n > self.capacity:
@@ -325,9 +368,14 @@ class AlePool:
                     f"max_emulators={self.capacity}; pass a larger max_emulators to "
                     f"envs.make({self.name!r}, max_emulators=...)"
                 )
-            fresh = min(n, self.capacity - self._next_fresh)
-            slots = np.arange(self._next_fresh, self._next_fresh + fresh, dtype=np.int64)
-            self._next_fresh += fresh
+            if workers is None:
+                fresh = min(n, self.capacity - self._next_fresh)
+                slots = np.arange(self._next_fresh, self._next_fresh + fresh, dtype=np.int64)
+            else:
+                slots = self._fresh_on(np.asarray(workers, np.int64).reshape(-1))
+                fresh = slots.size
+            if fresh:
+                self._next_fresh = max(self._next_fresh, int(slots.max()) + 1)
             if fresh < n:  # recycle the least recently stepped emulators
                 used = np.setdiff1d(np.arange(self._next_fresh), slots)
                 order = np.argsort(self._last_used[used], kind="stable")
@@ -344,6 +392,21 @@ class AlePool:
             self._last_used[slots] = self.host_calls
             return slots, self._seq[slots].copy(), v["ram"][slots].copy()
 
+    def _fresh_on(self, workers: np.ndarray) -> np.ndarray:
+        """Never-used slots for emulators wanted on `workers` (in order), as many as fit
+        below the capacity (a prefix of `workers`)."""
+        w_count = self.num_workers
+        base = self._next_fresh
+        nxt = {w: base + (w - base) % w_count for w in range(w_count)}
+        slots = []
+        for w in workers.tolist():
+            s = nxt[w % w_count]
+            if s >= self.capacity:
+                break
+            slots.append(s)
+            nxt[w % w_count] = s + w_count
+        return np.asarray(slots, np.int64)
+
     def step(self, slots, seq, reset, frame_actions) -> tuple[np.ndarray, np.ndarray]:
         """Advance emulators `slots` (n,) by their rows of `frame_actions` (n, F) (-1 ends a
         row), restarting first those with `reset`. Returns `(ram (n, 128), reward (n,))`."""
@@ -356,60 +419,121 @@ class AlePool:
         """`step`, writing each emulator's RAM and its float32 reward's 4 bytes into the
         rows of `out` (n, RAM_SIZE + 4) uint8 (the callback's packed result)."""
         with self._lock:
+            self._collect(self._submit(slots, seq, reset, frame_actions), slots, out)
+
+    def _submit(self, slots, seq, reset, frame_actions) -> int:
+        """Start a step of `slots` and return at once with its ticket; `_collect(ticket)`
+        waits for it. Up to MAX_IN_FLIGHT steps of disjoint slot sets may be in flight (a
+        pipelined rollout emulates one half-batch while the policy acts on the other)."""
+        with self._lock:
             start = time.perf_counter()
             self._check_open()
             slots = np.asarray(slots).reshape(-1)
             n = slots.size
             seq = np.asarray(seq).reshape(-1)
             frame_actions = np.asarray(frame_actions).reshape(n, -1)
+            v = self._v
             call = self.host_calls + 1
             workers, idx = self._validate(slots, seq, call)
+            if self._in_flight and (v["active"][idx] != 0).any():
+                # A slot already in flight: its step was submitted and never collected (an
+                # execution that failed between the two). Finish those steps; the state
+                # stepped again is then stale and says so.
+                self._drain()
+                workers, idx = self._validate(slots, seq, call)
+            while len(self._in_flight) >= MAX_IN_FLIGHT:  # orphans of a failed execution
+                self._finish(self._in_flight.popleft())
             f = frame_actions.shape[1]
             if f > MAX_FRAMES:
                 raise ValueError(f"at most {MAX_FRAMES} frames per step, got {f}")
-            v = self._v
             rows = v["frame_actions"]
             rows[idx, :f] = frame_actions
             if f < MAX_FRAMES:
                 rows[idx, f:] = -1  # a wider row written earlier must not run on
             v["reset"][idx] = np.asarray(reset).reshape(-1) != 0
-            v["active"][idx] = 1
-            try:
-                for w in workers:
-                    self._send(w, _STEP_MSG)
-                self._wait(workers, f"host step {call}")
-            finally:
-                if self._v is not None:
-                    v["active"][idx] = 0
+            busy = {g.group for g in self._in_flight}
+            group = next(g for g in range(1, MAX_IN_FLIGHT + 2) if g not in busy)
+            v["active"][idx] = group
+            ticket = next(self._tickets)
+            self._in_flight.append(_InFlight(ticket, group, tuple(workers), idx, slots, call))
             self.host_calls = call
-            self.host_steps += n
-            self._seq[idx] += 1
-            self._last_used[idx] = call
-            out[:, :RAM_SIZE] = v["ram"][idx]
-            out[:, RAM_SIZE:] = v["reward"][idx].view(np.uint8).reshape(n, 4)
+            if self.trace is not None:
+                self.trace.append(("submit", ticket))
+            for w in workers:
+                self._send(w, _step_msg(group))
             self.host_seconds += time.perf_counter() - start
+            return ticket
+
+    def _collect(self, ticket: int, slots, out: np.ndarray | None) -> None:
+        """Wait for the step `ticket` of `slots` (as submitted) and write its RAM and
+        reward bytes into `out` (n, RAM_SIZE + 4); steps submitted before it finish first."""
+        with self._lock:
+            start = time.perf_counter()
+            self._check_open()
+            if not any(g.ticket == ticket for g in self._in_flight):
+                raise StaleStateError(
+                    f"env {self.name!r}: host step ticket {ticket} is not in flight (it was "
+                    f"collected already, or the pool was restarted since it was submitted)"
+                )
+            while self._in_flight[0].ticket != ticket:
+                self._finish(self._in_flight.popleft())  # orphans of a failed execution
+            g = self._in_flight[0]
+            if not np.array_equal(np.asarray(slots).reshape(-1), g.slots):
+                raise StaleStateError(
+                    f"env {self.name!r}: host step {g.call}: the step collected is not the "
+                    f"batch submitted with ticket {ticket} (other slots or another order)"
+                )
+            self._in_flight.popleft()
+            self._finish(g, out)
+            if self.trace is not None:
+                self.trace.append(("collect", ticket))
+            self.host_seconds += time.perf_counter() - start
+
+    def _finish(self, g: _InFlight, out: np.ndarray | None = None) -> None:
+        """Wait for the workers of in-flight step `g`, book it, copy its outputs."""
+        v = self._v
+        try:
+            self._wait(g.workers, f"host step {g.call}")
+        finally:
+            if self._v is not None:
+                v["active"][g.idx] = 0
+        self.host_steps += g.slots.size
+        self._seq[g.idx] += 1
+        self._last_used[g.idx] = g.call
+        if out is not None:
+            n = g.slots.size
+            out[:, :RAM_SIZE] = v["ram"][g.idx]
+            out[:, RAM_SIZE:] = v["reward"][g.idx].view(np.uint8).reshape(n, 4)
+
+    def _drain(self) -> None:
+        """Finish every step in flight (before a command that is not a step)."""
+        while self._in_flight:
+            self._finish(self._in_flight.popleft())
 
     def _validate(self, slots: np.ndarray, seq: np.ndarray, call: int):
         """Refuse unknown, repeated or stale slots: `(workers owning slots, index)`, the
         index a slice where the slots are consecutive (cheaper than a fancy index).
 
-        Training steps the same slots every step, so the slot-set checks (and the owners)
-        are kept for the last set seen; a set stays valid since slots are never freed.
+        Training steps the same slots every step (two sets in turn when pipelined), so the
+        slot-set checks (and the owners) are kept for the last few sets seen; a set stays
+        valid since slots are never freed.
         """
         key = (slots.dtype.char, slots.tobytes())
-        checked = self._checked
-        if checked is None or checked[0] != key:
+        checked = self._checked.get(key)
+        if checked is None:
             self._check_slots(slots, call)
             workers = [int(w) for w in np.unique(slots % self.num_workers)]
             idx = slots.astype(np.int64)
             if idx.size and (np.diff(idx) == 1).all():
                 idx = slice(int(idx[0]), int(idx[-1]) + 1)
-            checked = self._checked = (key, workers, idx)
-        idx = checked[2]
+            if len(self._checked) >= 8:
+                self._checked.pop(next(iter(self._checked)))
+            checked = self._checked[key] = (workers, idx)
+        idx = checked[1]
         stale = self._seq[idx] != seq
         if stale.any():
             self._stale(slots, seq, stale, call)
-        return checked[1], idx
+        return checked[0], idx
 
     def _check_slots(self, slots: np.ndarray, call: int) -> None:
         if slots.size and (slots.min() < 0 or slots.max() >= self._next_fresh):
@@ -469,6 +593,7 @@ class AlePool:
         """Test hook: the emulator of `slot` fails on its next step (`raise`, `hang`, `exit`)."""
         with self._lock:
             self._check_open()
+            self._drain()
             w = int(slot) % self.num_workers
             self._send(w, ("fault", int(slot), kind))
             self._wait([w], "inject_fault")
@@ -497,7 +622,23 @@ def _groups(handle: np.ndarray):
         yield get_pool(int(h)), np.flatnonzero(handle == h)
 
 
-def _host_allocate(handle, key_data):
+def half_workers(batch: tuple[int, ...], num_workers: int, first_half: int) -> np.ndarray:
+    """Workers for a batch of emulators whose last axis a pipelined rollout splits at
+    `first_half` (`envs.core.first_half`): the first half on the first ceil(W/2) workers,
+    the second on the others (round-robin within each), so that collecting one half waits
+    for its own workers only while the others emulate the second. One worker serves both."""
+    n = batch[-1] if batch else 1
+    env = np.broadcast_to(np.arange(n), batch if batch else (1,)).reshape(-1)
+    in_a = env < first_half
+    group_a = max(1, (num_workers + 1) // 2)
+    group_b = max(1, num_workers - group_a)
+    offset_b = group_a if num_workers > 1 else 0
+    rank_a = np.cumsum(in_a) - 1
+    rank_b = np.cumsum(~in_a) - 1
+    return np.where(in_a, rank_a % group_a, offset_b + rank_b % group_b)
+
+
+def _host_allocate(handle, key_data, first_half=None):
     batch = np.shape(handle)
     handle = np.asarray(handle).reshape(-1)
     n = handle.size
@@ -505,7 +646,11 @@ def _host_allocate(handle, key_data):
     seq = np.zeros(n, np.int32)
     ram = np.zeros((n, RAM_SIZE), np.uint8)
     for pool, idx in _groups(handle):
-        s, q, r = pool.allocate(idx.size)
+        workers = None
+        if first_half is not None and pool.num_workers > 1:
+            workers = half_workers(batch, pool.num_workers, first_half(batch[-1] if batch
+                                                                       else 1))[idx]
+        s, q, r = pool.allocate(idx.size, workers)
         slots[idx], seq[idx], ram[idx] = s, q, r
     return slots.reshape(batch), seq.reshape(batch), ram.reshape(batch + (RAM_SIZE,))
 
@@ -530,11 +675,48 @@ def _host_step(packed):
     return out.reshape(batch + (RAM_SIZE + 4,))
 
 
-def pool_allocate(handle: jax.Array, key: jax.Array):
+def _host_submit(packed):
+    """The submit callback: `packed` rows as `_host_step`'s; starts the step and returns the
+    pool's ticket for every row ((...) int32), without waiting for the emulators."""
+    packed = np.asarray(packed)
+    batch = packed.shape[:-1]
+    rows = packed.reshape(-1, packed.shape[-1])
+    tickets = np.empty(rows.shape[0], np.int32)
+    for pool, idx in _groups(rows[:, 0]):
+        r = rows[idx]
+        tickets[idx] = pool._submit(r[:, 1], r[:, 2], r[:, 3], r[:, 4:])
+    return tickets.reshape(batch)
+
+
+def _host_collect(packed):
+    """The collect callback: `packed` (..., 4) int32 rows of (handle, slot, ticket, after),
+    in the order the rows were submitted; waits for the step and returns `_host_step`'s
+    result rows. `after` is only a data dependence (see `pool_collect`)."""
+    packed = np.asarray(packed)
+    batch = packed.shape[:-1]
+    rows = packed.reshape(-1, packed.shape[-1])
+    out = np.empty((rows.shape[0], RAM_SIZE + 4), np.uint8)
+    for pool, idx in _groups(rows[:, 0]):
+        r = rows[idx]
+        tickets = np.unique(r[:, 2])
+        if tickets.size != 1:
+            raise StaleStateError(
+                f"env {pool.name!r}: one collect of host steps from several submits "
+                f"(tickets {tickets.tolist()}); collect each batch as it was submitted"
+            )
+        part = np.empty((idx.size, RAM_SIZE + 4), np.uint8)
+        pool._collect(int(tickets[0]), r[:, 1], part)
+        out[idx] = part
+    return out.reshape(batch + (RAM_SIZE + 4,))
+
+
+def pool_allocate(handle: jax.Array, key: jax.Array, first_half=None):
     """Reset callback: `(slot, seq, ram)` of a fresh emulator at the course start.
 
     `key` only carries the batch shape (the emulators are deterministic); under `vmap` all
-    envs get their slots in one host call.
+    envs get their slots in one host call. `first_half(n)` (static), where given, is the
+    size of the first half-batch a pipelined rollout steps of the batch's last axis: the
+    halves then get workers of their own (`half_workers`).
     """
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
@@ -543,8 +725,9 @@ def pool_allocate(handle: jax.Array, key: jax.Array):
         jax.ShapeDtypeStruct((), jnp.int32),
         jax.ShapeDtypeStruct((RAM_SIZE,), jnp.uint8),
     )
+    host = functools.partial(_host_allocate, first_half=first_half)
     return jax.pure_callback(
-        _host_allocate, out, jnp.asarray(handle, jnp.int32), key, vmap_method="broadcast_all"
+        host, out, jnp.asarray(handle, jnp.int32), key, vmap_method="broadcast_all"
     )
 
 
@@ -566,4 +749,33 @@ def pool_step(handle, slot, seq, reset, frame_actions):
     packed = jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
     out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
     res = jax.pure_callback(_host_step, out, packed, vmap_method="broadcast_all")
+    return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)
+
+
+def pool_submit(handle, slot, seq, reset, frame_actions) -> jax.Array:
+    """First half of `pool_step`: start the step on the workers and return its ticket
+    (int32) at once. The emulators run while the caller's JAX code goes on (the policy of
+    the other half-batch in a pipelined rollout); `pool_collect` waits for them."""
+    scalars = jnp.stack([
+        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
+        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.int32),
+    ])
+    packed = jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
+    out = jax.ShapeDtypeStruct((), jnp.int32)
+    return jax.pure_callback(_host_submit, out, packed, vmap_method="broadcast_all")
+
+
+def pool_collect(handle, slot, ticket, after):
+    """Second half of `pool_step`: `(ram, native reward)` of the step `ticket`.
+
+    `after` (int32, any value) is a data dependence only: XLA orders callbacks by data
+    alone, so passing the ticket of a step submitted later (the other half-batch's) makes
+    this wait come after that submit, which is what lets the two overlap.
+    """
+    packed = jnp.stack([
+        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
+        jnp.asarray(ticket, jnp.int32), jnp.asarray(after, jnp.int32),
+    ])
+    out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
+    res = jax.pure_callback(_host_collect, out, packed, vmap_method="broadcast_all")
     return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)

@@ -18,6 +18,11 @@ import jax.numpy as jnp
 EPISODE_KEYS = ("episode_return", "episode_length")
 
 
+def first_half(n: int) -> int:
+    """Envs in the first half-batch of a pipelined rollout of `n` envs (the larger half)."""
+    return (n + 1) // 2
+
+
 class Environment:
     """Base class: subclasses implement `reset_env`, `step_env`, `action_mask` and the tasks.
 
@@ -103,9 +108,11 @@ class Environment:
         """
         params = self.default_params if params is None else params
         action = jnp.asarray(action, dtype=jnp.int32)
-        obs, new_state, events, terminated, truncated, stats = self.step_env(
-            key, state, action, params
-        )
+        return self._transition_from(state, params, *self.step_env(key, state, action, params))
+
+    def _transition_from(self, state, params, obs, new_state, events, terminated, truncated,
+                         stats):
+        """`transition`'s result from `step_env`'s outputs (the reward and the info)."""
         reward = self.reward(events, new_state, params).astype(jnp.float32)
         new_state = new_state.replace(episode_return=state.episode_return + reward)
         info = {
@@ -143,6 +150,28 @@ class Environment:
         info["final_obs"] = obs_end
         info["episode_done"] = done
         return obs, state, reward, terminated, truncated, info
+
+    # --- a step in two halves (the pipelined rollout of `artjax.ppo.rollout`) ------------
+    pipelined = False  # True where `step_begin` starts work that runs on while JAX goes on
+
+    def step_begin(self, key: jax.Array, state, action: jax.Array, params=None):
+        """Start `step(key, state, action, params)`; `step_finish` of the result gives its
+        outputs. A pure JAX env defers the whole step to `step_finish`; a host-backed env
+        (Skiing) sends the step to its emulators here and returns at once, so the caller
+        can compute something else (the other half-batch's policy) while they run."""
+        return (key, state, action)
+
+    def step_finish(self, pending, params=None, after=None):
+        """The outputs of `step` for `pending` (from `step_begin`). `after` (int32) is only
+        a data dependence: the finish comes after whatever computed it (see
+        `pending_token`)."""
+        key, state, action = pending
+        return self.step(key, state, action, params)
+
+    def pending_token(self, pending) -> jax.Array:
+        """An int32 that exists only once `pending`'s step has been started (its host
+        ticket), to order another half-batch's `step_finish` after this `step_begin`."""
+        return jnp.int32(0)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"

@@ -49,13 +49,15 @@ emulator restarts at the head of its next host step, inside the same host call.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
 from envs import ale_pool
-from envs.core import Environment
+from envs.core import Environment, first_half
 
 EVENT_NAMES = ("gate_passed", "gate_missed", "fall", "time")
 ACTION_NAMES = ("NOOP", "RIGHT", "LEFT")
@@ -108,6 +110,15 @@ class SkiingState:
     native_return: jax.Array  # () float32: sum of ALE's rewards this episode
     time: jax.Array  # () int32
     episode_return: jax.Array  # () float32
+
+
+@struct.dataclass
+class SkiingPending:
+    """A step sent to the emulators and not yet collected (`Skiing.step_begin`)."""
+
+    state: SkiingState
+    frames: jax.Array  # (max_frameskip,) int32 per-frame actions sent
+    ticket: jax.Array  # () int32: the pool's ticket for the step
 
 
 def skiing_params(
@@ -223,7 +234,10 @@ class Skiing(Environment):
 
     Constructor arguments (static, host side): `num_workers` emulator processes,
     `max_emulators` slots (about 0.7 MB each; slots of batches no longer stepped are
-    recycled), `timeout_s` for a worker's answer, `max_frameskip` frames per step at most.
+    recycled), `timeout_s` for a worker's answer, `max_frameskip` frames per step at most,
+    `pipeline`: let `artjax.ppo.rollout` step the batch as two half-batches in turn, one
+    emulating while the policy acts on the other (`step_begin` / `step_finish`; each half
+    on workers of its own); "auto" pipelines when the workers leave a core free.
     """
 
     event_names = EVENT_NAMES
@@ -242,8 +256,19 @@ class Skiing(Environment):
         max_emulators: int = 512,
         timeout_s: float = 60.0,
         max_frameskip: int = 4,
+        pipeline: bool | str = "auto",
     ):
         self.name = name
+        if pipeline not in (True, False, "auto"):
+            raise ValueError(f"pipeline must be True, False or 'auto', got {pipeline!r}")
+        if pipeline == "auto":
+            # Measured on 2 cores (benchmarks/RESULTS.md): the pipelined rollout is the
+            # faster one when a core is left for the trainer (1 worker: +11-20% agent
+            # steps/s), the slower one when the workers take every core (2 workers: -5 to
+            # -17%: the main process's doubled callback and dispatch work then competes
+            # with the emulators).
+            pipeline = int(num_workers) < _usable_cores()
+        self.pipelined = bool(pipeline)
         if not 1 <= int(max_frameskip) <= ale_pool.MAX_FRAMES:
             raise ValueError(
                 f"max_frameskip must be in 1..{ale_pool.MAX_FRAMES}, got {max_frameskip}"
@@ -282,7 +307,9 @@ class Skiing(Environment):
         )
 
     def reset_env(self, key, params):
-        slot, seq, ram = ale_pool.pool_allocate(jnp.int32(self.pool.handle), key)
+        slot, seq, ram = ale_pool.pool_allocate(
+            jnp.int32(self.pool.handle), key, first_half if self.pipelined else None
+        )
         z, zf = jnp.int32(0), jnp.float32(0.0)
         state = SkiingState(
             handle=jnp.int32(self.pool.handle), slot=slot, seq=seq,
@@ -314,6 +341,10 @@ class Skiing(Environment):
         ram, native = ale_pool.pool_step(
             state.handle, state.slot, state.seq, state.needs_reset, frames
         )
+        return self._after_host(state, frames, ram, native, params)
+
+    def _after_host(self, state: SkiingState, frames, ram, native, params):
+        """`step_env`'s outputs from the emulator's answer (RAM, native reward)."""
         prev = state.ram
         r = ram.astype(jnp.int32)
         gates_left = _bcd(r[RAM_GATES_LEFT])
@@ -365,9 +396,33 @@ class Skiing(Environment):
         """
         params = self.default_params if params is None else params
         key_step, _ = jax.random.split(key)
-        obs_end, state_end, reward, terminated, truncated, info = self.transition(
-            key_step, state, action, params
+        return self._auto_reset(params, *self.transition(key_step, state, action, params))
+
+    def step_begin(self, key, state: SkiingState, action, params=None):
+        """Send the step to the emulators and return at once (`SkiingPending`); the same
+        key gives the same frames as `step`."""
+        params = self.default_params if params is None else params
+        key_step, _ = jax.random.split(key)
+        frames = self.frame_actions(key_step, state, jnp.asarray(action, jnp.int32), params)
+        ticket = ale_pool.pool_submit(
+            state.handle, state.slot, state.seq, state.needs_reset, frames
         )
+        return SkiingPending(state=state, frames=frames, ticket=ticket)
+
+    def pending_token(self, pending: SkiingPending) -> jax.Array:
+        return pending.ticket
+
+    def step_finish(self, pending: SkiingPending, params=None, after=None):
+        """Wait for the emulators of `pending` and finish the step (equal to `step`)."""
+        params = self.default_params if params is None else params
+        state = pending.state
+        after = pending.ticket if after is None else after
+        ram, native = ale_pool.pool_collect(state.handle, state.slot, pending.ticket, after)
+        outs = self._after_host(state, pending.frames, ram, native, params)
+        return self._auto_reset(params, *self._transition_from(state, params, *outs))
+
+    def _auto_reset(self, params, obs_end, state_end, reward, terminated, truncated, info):
+        """`step`'s outputs from the transition's: an ended episode restarts (see `step`)."""
         done = jnp.logical_or(terminated, truncated)
         state_new = self._fresh(state_end, True)
         state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_new, state_end)
@@ -424,6 +479,13 @@ class Skiing(Environment):
             slot=jnp.asarray(slots.reshape(shape), jnp.int32),
             seq=jnp.asarray(seq.reshape(shape), jnp.int32),
         )
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def _course_start_ram() -> np.ndarray:

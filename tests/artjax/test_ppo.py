@@ -75,3 +75,54 @@ def test_masked_actions_are_never_sampled():
     assert np.asarray(traj.mask)[..., 5].any(), "some states face rubble"
     probs = jax.nn.softmax(traj.logits)
     assert float(jnp.max(jnp.where(traj.mask, 0.0, probs))) == 0.0
+
+
+def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
+    # A pure JAX env computes the same through the pipelined rollout as half-batch steps
+    # in a plain loop with the pipelined key layout (the step key split into A's and B's):
+    # what it adds is only the order, which matters for host-backed envs (Skiing).
+    env = envs.make("usar")
+    cfg = C.preset("usar")
+    n, steps = 5, 12  # odd: halves of 3 and 2
+    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=n, rollout_length=steps,
+                                   network=C.NetworkConfig(kind="mlp", hidden=(16,))))
+    trainer = make_train(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(3))
+    net, p = trainer.network, env.default_params
+
+    def policy(obs, mask):
+        return net.apply(state.params, obs, mask)
+
+    def value_fn(obs):
+        return net.apply(state.params, obs, method=type(net).value)
+
+    (end_state, end_obs, end_mask), traj = jax.jit(lambda s: ppo.rollout(
+        env, p, policy, value_fn, s.env_state, s.obs, s.mask, s.key, steps,
+        pipelined=True))(state)
+    plain = jax.jit(lambda s: ppo.rollout(
+        env, p, policy, value_fn, s.env_state, s.obs, s.mask, s.key, steps))(state)[1]
+    assert not np.array_equal(np.asarray(traj.action), np.asarray(plain.action))
+
+    keys = jax.vmap(jax.random.split)(jax.random.split(state.key, steps))
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    halves = [(0, 3), (3, 5)]
+    carry = [(jax.tree.map(lambda x, lo=lo, hi=hi: x[lo:hi], state.env_state),
+              state.obs[lo:hi], state.mask[lo:hi]) for lo, hi in halves]
+    actions = np.zeros((steps, n), np.int32)
+    rewards = np.zeros((steps, n), np.float32)
+    for t in range(steps):
+        for h, (lo, hi) in enumerate(halves):
+            st, obs, mask = carry[h]
+            k_act, k_env, _ = jax.random.split(keys[t, h], 3)
+            logits, _ = policy(obs, mask)
+            a = jax.random.categorical(k_act, logits)
+            obs2, st2, r, _, _, info = step(jax.random.split(k_env, hi - lo), st, a, p)
+            actions[t, lo:hi], rewards[t, lo:hi] = a, r
+            carry[h] = (st2, obs2, info["action_mask"])
+    np.testing.assert_array_equal(np.asarray(traj.action), actions)
+    np.testing.assert_array_equal(np.asarray(traj.reward), rewards)
+    np.testing.assert_array_equal(np.asarray(end_obs),
+                                  np.concatenate([carry[0][1], carry[1][1]]))
+    np.testing.assert_array_equal(np.asarray(end_mask),
+                                  np.concatenate([carry[0][2], carry[1][2]]))
+    assert traj.obs.shape[:2] == (steps, n)

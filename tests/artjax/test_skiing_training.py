@@ -149,3 +149,30 @@ def test_evaluation_batches_stay_within_the_emulator_pool():
     assert stats["episode_return"].shape == (5,)
     assert env.pool.allocate_calls == 3  # 3 batches of 2 (half the pool), one dropped
     env.close()
+
+
+def test_training_through_the_pipelined_rollout_is_deterministic(tmp_path):
+    # The trainer's rollouts step Skiing as two half-batches in turn (the default where the
+    # workers leave a core free): same key, same run; every emulator stepped once per step.
+    cfg = tiny_skiing(tmp_path / "run")
+    env = envs.make("skiing", num_workers=2, pipeline=True)
+    try:
+        trainer = make_train(env, cfg)
+        init, chunk = jax.jit(trainer.init), jax.jit(trainer.run_chunk)
+
+        def two_chunks():
+            state = init(jax.random.PRNGKey(4))
+            state, m1 = chunk(state)
+            state, m2 = chunk(state)
+            return state, jax.tree.map(np.asarray, (m1, m2))
+
+        a, ma = two_chunks()
+        b, mb = two_chunks()
+        chex.assert_trees_all_equal(a.params, b.params)
+        chex.assert_trees_all_equal(ma, mb)
+        slots = np.asarray(a.env_state.slot).reshape(-1)
+        assert not np.array_equal(slots, np.asarray(b.env_state.slot).reshape(-1))
+        np.testing.assert_array_equal(env.pool.emulator_steps(slots),
+                                      2 * cfg.ppo.rollout_length)
+    finally:
+        env.close()

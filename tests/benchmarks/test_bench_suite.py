@@ -129,11 +129,13 @@ def test_missing_parts_and_errors_are_reported_not_fatal():
 
 @pytest.mark.timeout(60)
 def test_skiing_table_is_parsed_from_the_scripts_output():
-    out = ("\nALE Skiing, 2 seeds\n\n| workers | jitted rollout (agent steps/s) | Python loop "
-           "| callback overhead | speed-up |\n|---|---|---|---|---|\n"
-           "| 1 | 1,949 | 2,528 | +29.7% | 1.00x / 1.00x |\n| 2 | 2,893 | 3,915 | -3.5% | x |\n")
+    out = ("\nALE Skiing, 2 seeds\n\n| workers | rollout | jitted rollout (agent steps/s) "
+           "| Python loop | callback overhead | speed-up |\n|---|---|---|---|---|---|\n"
+           "| 1 | plain | 1,949 | 2,528 | +29.7% | 1.00x / 1.00x |\n"
+           "| 2 | pipelined | 2,893 | 3,915 | -3.5% | x |\n")
     rows = suite.parse_skiing(out)
     assert [r["workers"] for r in rows] == [1, 2]
+    assert [r["rollout"] for r in rows] == ["plain", "pipelined"]
     assert rows[0]["rollout_sps"] == 1949 and rows[0]["loop_sps"] == 2528
     assert rows[0]["overhead"] == pytest.approx(0.297) and rows[1]["overhead"] == -0.035
     assert suite.parse_skiing("no table here") == []

@@ -489,3 +489,200 @@ def test_an_action_out_of_range_is_named():
     with pytest.raises(ale_pool.AlePoolError, match="action 5 out of range"):
         fresh.pool.step(slots, seq, [False], [[5, -1]])
     assert fresh.pool.closed
+
+
+# --- the pipelined step: two half-batches in flight --------------------------------------
+def _reset_fn(env, num_envs):
+    return jax.jit(lambda key, p: jax.vmap(env.reset, in_axes=(0, None))(
+        jax.random.split(key, num_envs), p))
+
+
+@pytest.mark.timeout(60)
+def test_step_begin_then_finish_is_step(env):
+    # Two pools from the same reset (the emulators are deterministic): one stepped by
+    # `step`, the other by `step_begin` + `step_finish`, with the same keys.
+    other = envs.make("skiing", num_workers=1)
+    try:
+        p = env.task("source")
+        n, steps = 3, 60
+
+        def play(e, split):
+            def body(carry, k):
+                obs, state = carry
+                keys = jax.random.split(k, n)
+                if split:
+                    pending = jax.vmap(e.step_begin, in_axes=(0, 0, 0, None))(
+                        keys, state, steering(obs), p)
+                    out = jax.vmap(e.step_finish, in_axes=(0, None, None))(pending, p, 0)
+                else:
+                    out = jax.vmap(e.step, in_axes=(0, 0, 0, None))(
+                        keys, state, steering(obs), p)
+                obs, state, r, te, tr, info = out
+                return (obs, state), dict(obs=obs, ram=state.ram, r=r, te=te, tr=tr,
+                                          done=info["episode_done"], final=info["final_obs"])
+
+            return jax.jit(lambda obs, state: jax.lax.scan(
+                body, (obs, state), jax.random.split(jax.random.key(3), steps)))
+
+        obs_a, st_a = _reset_fn(env, n)(jax.random.key(2), p)
+        obs_b, st_b = _reset_fn(other, n)(jax.random.key(2), p)
+        _, a = play(env, False)(obs_a, st_a)
+        _, b = play(other, True)(obs_b, st_b)
+        for k in a:
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+        assert np.asarray(a["r"]).any()
+    finally:
+        other.close()
+
+
+@pytest.mark.timeout(90)
+def test_pipelined_rollout_overlaps_the_halves_in_order(env):
+    # The host must see: submit A, [submit B, collect A, submit A', collect B]..., i.e.
+    # every collect after the other half's submit (so one half emulates while the policy
+    # acts on the other), each half stepped once per agent step.
+    from artjax import ppo
+
+    p = env.task("target")
+    seeds, n, steps = 2, 4, 6
+    pool = env.pool
+
+    def policy(obs, mask):
+        return jnp.zeros(obs.shape[:1] + (3,)), jnp.zeros(obs.shape[:1])
+
+    def value_fn(obs):
+        return jnp.zeros(obs.shape[:1])
+
+    def one_seed(key):
+        k0, k1 = jax.random.split(key)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, n), p)
+        mask = jnp.ones((n, 3), bool)
+        (state, obs, _), traj = ppo.rollout(env, p, policy, value_fn, state, obs, mask, k1,
+                                            steps, pipelined=True)
+        return state, traj
+
+    run = jax.jit(jax.vmap(one_seed))
+    jax.block_until_ready(run(jax.random.split(jax.random.key(1), seeds)))  # compile
+    calls, pool.trace = pool.host_calls, []
+    try:
+        state, traj = jax.block_until_ready(run(jax.random.split(jax.random.key(2), seeds)))
+        trace = pool.trace
+    finally:
+        pool.trace = None
+    assert traj.action.shape == (seeds, steps, n)
+    assert pool.host_calls - calls == 2 * steps  # one submit per half-batch and step
+    kinds = [k for k, _ in trace]
+    assert kinds[:2] == ["submit", "submit"] and kinds[-2:] == ["collect", "collect"]
+    assert kinds[2:-2] == ["collect", "submit"] * (2 * steps - 2)
+    submitted = [t for k, t in trace if k == "submit"]
+    collected = [t for k, t in trace if k == "collect"]
+    assert collected == submitted  # in submission order, each exactly once
+    for i, t in enumerate(collected[:-1]):  # collect i comes after submit i + 1
+        assert trace.index(("collect", t)) > trace.index(("submit", submitted[i + 1]))
+    slots = np.asarray(state.slot).reshape(-1)
+    np.testing.assert_array_equal(pool.emulator_steps(slots), steps)
+
+
+@pytest.mark.timeout(60)
+def test_pipelined_rollout_same_key_same_trajectories(env):
+    from artjax import ppo
+
+    p = env.task("target")
+    n, steps = 4, 40
+
+    def policy(obs, mask):
+        logits = jnp.stack([obs[:, 4], -obs[:, 4], obs[:, 1]], axis=1) * 3.0
+        return logits, jnp.zeros(obs.shape[:1])
+
+    def value_fn(obs):
+        return jnp.zeros(obs.shape[:1])
+
+    @jax.jit
+    def run(key):
+        k0, k1 = jax.random.split(key)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, n), p)
+        mask = jnp.ones((n, 3), bool)
+        _, traj = ppo.rollout(env, p, policy, value_fn, state, obs, mask, k1, steps,
+                              pipelined=True)
+        return traj
+
+    a, b, c = (jax.tree.map(np.asarray, run(jax.random.key(k))) for k in (4, 4, 5))
+    np.testing.assert_array_equal(a.action, b.action)
+    np.testing.assert_array_equal(a.obs, b.obs)
+    np.testing.assert_array_equal(a.reward, b.reward)
+    assert not np.array_equal(a.action, c.action)
+
+
+@pytest.mark.timeout(60)
+def test_pool_steps_in_flight_are_ordered_and_never_mixed():
+    fresh = envs.make("skiing", num_workers=2)
+    pool = fresh.pool
+    try:
+        slots, seq, _ = pool.allocate(4)
+        a, b = slots[:2], slots[2:]
+        frames = np.full((2, 4), NOOP)
+        no = np.zeros(2, bool)
+        out_a = np.empty((2, ale_pool.RAM_SIZE + 4), np.uint8)
+        out_b = out_a.copy()
+        ta = pool._submit(a, seq[:2], no, frames)
+        tb = pool._submit(b, seq[2:], no, frames)
+        with pytest.raises(ale_pool.StaleStateError, match="not the batch submitted"):
+            pool._collect(ta, b, out_a)  # the wrong slots for that ticket
+        pool._collect(ta, a, out_a)
+        pool._collect(tb, b, out_b)
+        with pytest.raises(ale_pool.StaleStateError, match="not in flight"):
+            pool._collect(ta, a, out_a)  # collected already
+        np.testing.assert_array_equal(pool.emulator_steps(slots), 1)
+        # Collecting the newer step first finishes the older one (an orphan: its result
+        # is lost), and its state is then stale.
+        ta = pool._submit(a, seq[:2] + 1, no, frames)
+        tb = pool._submit(b, seq[2:] + 1, no, frames)
+        pool._collect(tb, b, out_b)
+        with pytest.raises(ale_pool.StaleStateError, match="not in flight"):
+            pool._collect(ta, a, out_a)
+        with pytest.raises(ale_pool.StaleStateError, match="stale"):
+            pool.step(a, seq[:2] + 1, no, frames)  # the state that missed its result
+        # A step submitted and never collected (an execution that failed in between)
+        # does not block the pool: the next command finishes it first.
+        pool._submit(a, seq[:2] + 2, no, frames)
+        pool.step(b, seq[2:] + 2, no, frames)
+        np.testing.assert_array_equal(pool.emulator_steps(slots), 3)
+        pool._submit(a, seq[:2] + 3, no, frames)
+        assert len(pool.get_states(slots)) == 4  # drains first; replies stay in order
+        with pytest.raises(ale_pool.StaleStateError, match="stale"):
+            pool._submit(a, seq[:2] + 3, no, frames)  # that state was stepped already
+        assert not pool.closed
+    finally:
+        fresh.close()
+
+
+@pytest.mark.timeout(60)
+def test_pipelined_halves_get_workers_of_their_own():
+    # With 2 workers the first half-batch (3 of 5 envs) lives on worker 0 and the second on
+    # worker 1, for every seed: collecting one half waits for its own worker alone.
+    np.testing.assert_array_equal(
+        ale_pool.half_workers((2, 5), 2, 3), [0, 0, 0, 1, 1] * 2)
+    np.testing.assert_array_equal(
+        ale_pool.half_workers((4,), 3, 2), [0, 1, 2, 2])
+    for pipeline, expect in ((True, [0, 0, 0, 1, 1]), (False, None)):
+        e = envs.make("skiing", num_workers=2, pipeline=pipeline)
+        try:
+            p = e.task("target")
+            reset = jax.jit(jax.vmap(lambda k: jax.vmap(e.reset, in_axes=(0, None))(
+                jax.random.split(k, 5), p)))
+            _, state = reset(jax.random.split(jax.random.key(0), 2))
+            slots = np.asarray(state.slot)
+            assert np.unique(slots).size == 10
+            if expect is None:
+                np.testing.assert_array_equal(slots.reshape(-1), np.arange(10))
+            else:
+                np.testing.assert_array_equal(slots % 2, [expect, expect])
+        finally:
+            e.close()
+    # "auto" pipelines where the workers leave a core to the trainer.
+    cores = len(os.sched_getaffinity(0))
+    for workers in (1, 2):
+        e = envs.make("skiing", num_workers=workers)
+        assert e.pipelined == (workers < cores)
+        e.close()
+    with pytest.raises(ValueError, match="pipeline must be"):
+        envs.make("skiing", pipeline="yes")
