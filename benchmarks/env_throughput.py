@@ -12,6 +12,11 @@ side in the same process.
     python benchmarks/env_throughput.py                 # all envs, 64..4096
     python benchmarks/env_throughput.py --envs pacman   # ours vs Jumanji's PacMan
     python benchmarks/env_throughput.py --envs usar --sizes 1024 --markdown
+    python benchmarks/env_throughput.py --devices 2     # also the env axis over both cores
+
+With `--devices N` every JAX row is timed twice: on one device, and with the env axis
+sharded over N host devices (`jax.sharding`; the step then runs on N cores). The NumPy
+peer and Jumanji run as they are (one core; a NumPy vector env has no second core to use).
 """
 
 from __future__ import annotations
@@ -25,9 +30,27 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+
+def _devices_in(argv) -> int:
+    """`--devices N` from the command line, read before JAX starts (host devices are
+    fixed when its CPU backend starts)."""
+    for i, a in enumerate(argv):
+        if a == "--devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--devices="):
+            return int(a.split("=", 1)[1])
+    return 1
+
+
+if __name__ == "__main__" and _devices_in(sys.argv) > 1:
+    _flag = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+    os.environ["XLA_FLAGS"] = (f"{os.environ.get('XLA_FLAGS', '')} "
+                               f"{_flag}={_devices_in(sys.argv)}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -37,8 +60,17 @@ from benchmarks.peers import jumanji_pacman  # noqa: E402
 from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
 
 
-def jax_runner(env, params, num_envs: int, num_steps: int):
-    """A jitted `key -> total reward` playing random legal actions for num_steps."""
+def jax_runner(env, params, num_envs: int, num_steps: int, devices: int = 1):
+    """A jitted `key -> total reward` playing random legal actions for num_steps; with
+    `devices` > 1 the env axis is sharded over that many (host) devices, so the step runs
+    on as many cores."""
+    shard = None
+    if devices > 1:
+        mesh = Mesh(np.array(jax.devices()[:devices]), ("envs",))
+        sharding = NamedSharding(mesh, PartitionSpec("envs"))
+
+        def shard(tree):
+            return jax.lax.with_sharding_constraint(tree, sharding)
 
     def body(carry, key):
         state, mask, total = carry
@@ -54,6 +86,8 @@ def jax_runner(env, params, num_envs: int, num_steps: int):
         k0, k1 = jax.random.split(key)
         _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k0, num_envs), params)
         mask = jax.vmap(env.action_mask, in_axes=(0, None))(state, params)
+        if shard is not None:
+            state, mask = shard((state, mask))
         (_, _, total), _ = jax.lax.scan(
             body, (state, mask, jnp.float32(0)), jax.random.split(k1, num_steps)
         )
@@ -62,10 +96,12 @@ def jax_runner(env, params, num_envs: int, num_steps: int):
     return run
 
 
-def time_jax(env_name: str, num_envs: int, num_steps: int, repeats: int) -> dict:
+def time_jax(env_name: str, num_envs: int, num_steps: int, repeats: int,
+             devices: int = 1) -> dict:
     env = envs.make(env_name)
-    run = jax_runner(env, env.default_params, num_envs, num_steps)
-    return {"impl": "jax", "env": env_name, **_time_jitted(run, num_envs, num_steps, repeats)}
+    run = jax_runner(env, env.default_params, num_envs, num_steps, devices)
+    return {"impl": "jax", "env": env_name, "devices": devices,
+            **_time_jitted(run, num_envs, num_steps, repeats)}
 
 
 def time_jumanji(num_envs: int, num_steps: int, repeats: int) -> dict:
@@ -133,8 +169,15 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--peer-steps", type=int, default=20, help="steps per timed run (NumPy)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="also time every JAX env with its env axis sharded over this many "
+                         "host devices (one per core; the peers use one core)")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
+    if args.devices > len(jax.devices()):
+        raise SystemExit(f"--devices {args.devices}: JAX sees {len(jax.devices())} device(s); "
+                         "pass --devices on the command line (it sets the host device count "
+                         "before JAX starts)")
     rows = []
     print(f"machine: {machine()}")
     print(f"{'impl':>16} {'env':>11} {'envs':>6} {'steps/s':>12} {'compile s':>10} {'ratio':>9}")
@@ -166,6 +209,13 @@ def main(argv=None) -> list[dict]:
                 f"{'jax':>16} {name:>11} {n:>6} {row['steps_per_s']:>12,.0f} "
                 f"{row['compile_s']:>10.2f} {ratio:>9}"
             )
+            if args.devices > 1 and n % args.devices == 0:
+                wide = time_jax(name, n, args.steps, args.repeats, args.devices)
+                if "ratio_vs_numpy" in row:  # (Jumanji, JAX too, could shard as well)
+                    wide["ratio_vs_numpy"] = wide["steps_per_s"] / peer["steps_per_s"]
+                rows.append(wide)
+                print(f"{'jax, ' + str(args.devices) + ' devices':>16} {name:>11} {n:>6} "
+                      f"{wide['steps_per_s']:>12,.0f} {wide['compile_s']:>10.2f}")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
     return rows

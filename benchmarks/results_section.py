@@ -78,35 +78,42 @@ def env_rows(part: dict) -> tuple[list[str], dict]:
     rows = part.get("rows", [])
     by = {}
     for r in rows:
-        by.setdefault(r["num_envs"], {})[(r["impl"], r["env"])] = r
+        by.setdefault(r["num_envs"], {})[(r["impl"], r["env"], r.get("devices", 1))] = r
     out = []
     for n in sorted(by):
         g = by[n]
-        numpy = g.get(("numpy+gymnasium", "usar"))
-        jum = g.get(("jumanji", "PacMan-v1"))
-        for (impl, env), r in sorted(g.items(), key=lambda kv: kv[0][1]):
+        numpy = g.get(("numpy+gymnasium", "usar", 1))
+        jum = g.get(("jumanji", "PacMan-v1", 1))
+        for (impl, env, devices), r in sorted(g.items(), key=lambda kv: (kv[0][1], kv[0][2])):
             if impl != "jax":
                 continue
             peer, ratio = "-", None
             if env == "usar" and numpy:
                 peer, ratio = f"NumPy+gymnasium USAR {numpy['steps_per_s']:,.0f}", \
                     r["steps_per_s"] / numpy["steps_per_s"]
-            elif env == "pacman" and jum:
+            elif env == "pacman" and jum and devices == 1:  # Jumanji runs on one device
                 peer, ratio = f"Jumanji PacMan-v1 {jum['steps_per_s']:,.0f}", \
                     r["steps_per_s"] / jum["steps_per_s"]
-            out.append([env, f"{n:,}", _f(r["steps_per_s"]), peer,
+            out.append([env, f"{n:,}", devices, _f(r["steps_per_s"]), peer,
                         f"**{ratio:.1f}x**" if ratio else "-", _f(r["compile_s"], "{:.1f}")])
-    # The target: USAR vs the NumPy peer at ENV_TARGET_ENVS (else the largest batch run).
-    with_peer = [n for n in by if ("numpy+gymnasium", "usar") in by[n] and ("jax", "usar")
-                 in by[n]]
+    # The target: USAR vs the NumPy peer at ENV_TARGET_ENVS (else the largest batch run), on
+    # one device as the peer has one core; the sharded row beside it.
+    with_peer = [n for n in by if ("numpy+gymnasium", "usar", 1) in by[n]
+                 and ("jax", "usar", 1) in by[n]]
     target = {}
     if with_peer:
         n = ENV_TARGET_ENVS if ENV_TARGET_ENVS in with_peer else max(with_peer)
-        target = {"envs": n, "ratio": by[n][("jax", "usar")]["steps_per_s"]
-                  / by[n][("numpy+gymnasium", "usar")]["steps_per_s"]}
+        peer_sps = by[n][("numpy+gymnasium", "usar", 1)]["steps_per_s"]
+        target = {"envs": n, "ratio": by[n][("jax", "usar", 1)]["steps_per_s"] / peer_sps}
+        wide = [r for (impl, env, d), r in by[n].items() if impl == "jax" and env == "usar"
+                and d > 1]
+        if wide:
+            target["wide"] = (wide[0]["devices"], wide[0]["steps_per_s"] / peer_sps)
     lines = [f"Command: `{part.get('command', '')}` (JAX: median of the timed runs after a "
-             "compiling one; random legal actions, auto-reset included).", ""]
-    lines += _table(["env", "envs", "JAX steps/s", "peer steps/s", "JAX / peer",
+             "compiling one; random legal actions, auto-reset included; `devices` > 1: the env "
+             "axis sharded over that many host devices, one per core, the peers on one core).",
+             ""]
+    lines += _table(["env", "envs", "devices", "JAX steps/s", "peer steps/s", "JAX / peer",
                      "JAX compile s"], out)
     return lines, target
 
@@ -258,9 +265,15 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
                      f"{100 * cp['fraction_of_matmul_peak']:.1f}%" if cp else "not measured",
                      _speed(cp["fraction_of_matmul_peak"] >= 0.8 if cp else None)])
     if env_t is not None:
-        rows.append(["Env stepping (USAR): >= 50x the NumPy peer",
-                     f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs" if env_t else
-                     "not measured", _speed(env_t["ratio"] >= 50 if env_t else None)])
+        measured = "not measured"
+        if env_t:
+            measured = f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs, 1 device"
+            if "wide" in env_t:
+                d, ratio = env_t["wide"]
+                measured += (f" (the peer's one core; with the envs over {d} devices, "
+                             f"{d} cores: {ratio:.1f}x)")
+        rows.append(["Env stepping (USAR): >= 50x the NumPy peer", measured,
+                     _speed(env_t["ratio"] >= 50 if env_t else None)])
     if art_t is not None:
         fits = art_t["fits"]
         worst = max(fits) if fits else None

@@ -122,7 +122,7 @@ class Suite:
                      "--peer-steps", "2"]
         else:
             extra = ["--envs", "usar,usar10,navigation,pacman", "--sizes", "64,256,1024,4096",
-                     "--steps", "200", "--peer-steps", "20"]
+                     "--steps", "200", "--peer-steps", "20", "--devices", "2"]
         wall, rss, _ = self.script("env_throughput.py", *extra, "--repeats", a.repeats,
                                    "--json", out)
         data = json.loads(out.read_text())
