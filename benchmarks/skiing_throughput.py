@@ -11,6 +11,8 @@ Two questions about the host bridge (`envs/ale_pool.py`):
      from the rollout), so both emulate exactly the same frames. Overhead = time ratio - 1.
   2. Do the worker processes run in parallel? The same measurements with 1 and 2 workers;
      speed-ups are against 1 worker's plain rollout (the loop's against 1 worker's loop).
+     With 2 workers also the pool whose worker 0 is the main process itself (`inline`: it
+     emulates its share inside the step call instead of waiting for a second process).
 
 Sticky actions are off here (frame skip 4) so the replay's frames are the actions
 repeated; the emulation cost does not depend on that. The setups take turns within every
@@ -130,9 +132,11 @@ class Setup:
     """One pool of `num_workers` workers, its compiled rollout (plain or pipelined), and
     the rollout's state."""
 
-    def __init__(self, num_workers: int, pipelined: bool, args):
+    def __init__(self, num_workers: int, pipelined: bool, inline: bool, args):
         self.workers, self.pipelined, self.args = num_workers, pipelined, args
-        self.env = envs.make("skiing", num_workers=num_workers, pipeline=pipelined)
+        self.env = envs.make("skiing", num_workers=num_workers, pipeline=pipelined,
+                             inline=inline)
+        self.inline = self.env.pool.inline
         params = sk.skiing_params(sk.TARGET_WEIGHTS, sticky_prob=0.0, frameskip=FRAMESKIP)
         reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps,
                                         pipelined)
@@ -178,7 +182,9 @@ def measure_all(args) -> list[dict]:
     """Every (worker count, rollout) setup in turn within each repeat; per-setup medians,
     the overhead against its own Python replay and the speed-up against 1 worker's plain
     rollout (for the loop: 1 worker's loop)."""
-    setups = [Setup(w, p, args) for w in args.workers for p in args.rollouts]
+    combos = [(w, p, i) for w in args.workers for p in args.rollouts for i in args.inline
+              if w > 1 or not i]  # (1 worker: inline means nothing)
+    setups = [Setup(w, p, i, args) for w, p, i in dict.fromkeys(combos)]
     try:
         for i in range(args.repeats):
             for st in setups:
@@ -191,7 +197,8 @@ def measure_all(args) -> list[dict]:
     out = []
     for st in setups:
         med = {k: statistics.median(r[k] for r in st.rows) for k in st.rows[0]}
-        r = dict(workers=st.workers, rollout="pipelined" if st.pipelined else "plain",
+        mode = "pipelined" if st.pipelined else "plain"
+        r = dict(workers=st.workers, rollout=mode + (", worker 0 inline" if st.inline else ""),
                  compile_s=st.compile_s, jax_sps=n / med["jax_s"],
                  py_sps=n / med["py_s"], busy=med["busy"], host_ms=med["host_ms"],
                  outside_ms=med["outside_ms"], loop_ms=med["loop_ms"],
@@ -214,8 +221,11 @@ def main(argv=None) -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--rollouts", nargs="+", default=["plain", "pipelined"],
                     choices=["plain", "pipelined"])
+    ap.add_argument("--inline", nargs="+", default=["no", "yes"], choices=["no", "yes"],
+                    help="pools with worker 0 in this process (yes) and without (no)")
     args = ap.parse_args(argv)
     args.rollouts = [r == "pipelined" for r in args.rollouts]
+    args.inline = [i == "yes" for i in args.inline]
     load0 = os.getloadavg()[0]
     rows = measure_all(args)
     cpu = platform.processor() or platform.machine()

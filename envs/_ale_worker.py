@@ -83,9 +83,12 @@ def _new_emulator():
 
 
 class Worker:
-    def __init__(self, shm_name: str, capacity: int, index: int, num_workers: int):
-        self.shm = _attach(shm_name)
-        self.v = views(self.shm.buf, capacity)
+    """The emulators of slots `s % num_workers == index`. `buf` (the pool's own mapping)
+    makes an in-process worker, for a pool whose main process emulates a share itself."""
+
+    def __init__(self, shm_name: str, capacity: int, index: int, num_workers: int, buf=None):
+        self.shm = _attach(shm_name) if buf is None else None
+        self.v = views(self.shm.buf if buf is None else buf, capacity)
         self.index, self.num_workers = index, num_workers
         self.emulators: dict[int, object] = {}
         self.start_state = None
@@ -176,6 +179,26 @@ class Worker:
             ale.getRAM(self.v["ram"][int(s)])
 
 
+def handle(worker: Worker, msg) -> object:
+    """Run one command (not "close") on `worker`; returns the reply's payload."""
+    cmd = msg[0]
+    if cmd == "step":
+        worker.step(msg[1])
+        return None
+    if cmd == "allocate":
+        worker.allocate()
+        return None
+    if cmd == "get":
+        return worker.get_states(msg[1])
+    if cmd == "set":
+        worker.set_states(msg[1], msg[2])
+        return None
+    if cmd == "fault":
+        worker.faults[int(msg[1])] = msg[2]
+        return None
+    raise ValueError(f"unknown command {cmd!r}")
+
+
 def main(fd_in: int, fd_out: int, shm_name: str, capacity: int, index: int, workers: int):
     import signal
     from multiprocessing.connection import Connection
@@ -197,28 +220,11 @@ def main(fd_in: int, fd_out: int, shm_name: str, capacity: int, index: int, work
             msg = cin.recv()
         except (EOFError, OSError):
             break  # the parent is gone
-        cmd = msg[0]
         try:
-            if cmd == "step":
-                worker.step(msg[1])
-                out = None
-            elif cmd == "allocate":
-                worker.allocate()
-                out = None
-            elif cmd == "get":
-                out = worker.get_states(msg[1])
-            elif cmd == "set":
-                worker.set_states(msg[1], msg[2])
-                out = None
-            elif cmd == "fault":
-                worker.faults[int(msg[1])] = msg[2]
-                out = None
-            elif cmd == "close":
+            if msg[0] == "close":
                 cout.send(("ok", None))
                 break
-            else:
-                raise ValueError(f"unknown command {cmd!r}")
-            cout.send(("ok", out))
+            cout.send(("ok", handle(worker, msg)))
         except Exception:
             try:
                 cout.send(("error", traceback.format_exc()))

@@ -78,6 +78,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 import weakref
 from multiprocessing import connection, shared_memory
 from pathlib import Path
@@ -138,6 +139,7 @@ def require_ale(env_name: str = "skiing"):
 
 def _shutdown(procs, conns, shm, grace_s: float = 2.0) -> None:
     """End the workers and free the shared block (also the finalizer at exit)."""
+    conns = [c for c in conns if c is not None]  # (None: the in-process worker's places)
     for c in conns:
         try:
             c.send(("close",))
@@ -145,6 +147,8 @@ def _shutdown(procs, conns, shm, grace_s: float = 2.0) -> None:
             pass
     deadline = time.monotonic() + grace_s
     for p in procs:
+        if p is None:
+            continue
         try:
             p.wait(max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
@@ -168,6 +172,12 @@ class AlePool:
 
     Workers start on the first allocation, emulators on their slot's first allocation.
     All methods are thread-safe (XLA may run independent callbacks on different threads).
+
+    `inline=True` (with 2 or more workers) makes worker 0 the calling process itself: it
+    emulates its share inside the step call, while the worker processes emulate theirs,
+    instead of waiting for them. Where the workers take every core this saves a process
+    and its wake-ups; the price is that worker 0 cannot time out or be killed apart (its
+    exceptions still surface as AlePoolError).
     """
 
     def __init__(
@@ -176,6 +186,7 @@ class AlePool:
         max_emulators: int = 512,
         timeout_s: float = 60.0,
         name: str = "skiing",
+        inline: bool = False,
     ):
         if int(num_workers) < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
@@ -209,6 +220,9 @@ class AlePool:
         self._checked: dict = {}  # slot-set key -> (workers, index) of recent sets validated
         self._in_flight: collections.deque[_InFlight] = collections.deque()  # submit order
         self._tickets = itertools.count(1)
+        self.inline = bool(inline) and self.num_workers > 1
+        self._inline: W.Worker | None = None  # worker 0 when inline
+        self._inline_queue: collections.deque = collections.deque()  # its commands, unrun
         _POOLS[self.handle] = self
 
     # --- life cycle --------------------------------------------------------------------
@@ -222,7 +236,8 @@ class AlePool:
 
     @property
     def worker_pids(self) -> list[int]:
-        return [p.pid for p in self._procs]
+        """The worker processes (not the calling process where worker 0 is inline)."""
+        return [p.pid for p in self._procs if p is not None]
 
     def _start(self) -> None:
         _, size = W.shm_layout(self.capacity)
@@ -235,6 +250,12 @@ class AlePool:
         script = str(Path(W.__file__).resolve())
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         for i in range(self.num_workers):
+            if self.inline and i == 0:
+                self._inline = W.Worker(self._shm.name, self.capacity, 0, self.num_workers,
+                                        buf=self._shm.buf)
+                self._procs.append(None)
+                self._conns += [None, None]
+                continue
             down_r, down_w = os.pipe()  # parent -> worker
             up_r, up_w = os.pipe()  # worker -> parent
             args = [down_r, up_w, self._shm.name, self.capacity, i, self.num_workers]
@@ -247,7 +268,8 @@ class AlePool:
             self._procs.append(proc)
             self._conns.append(connection.Connection(down_w, readable=False))
             self._conns.append(connection.Connection(up_r, writable=False))
-        self._wait(range(self.num_workers), "worker start-up", start_timeout=True)
+        self._wait(range(1 if self.inline else 0, self.num_workers), "worker start-up",
+                   start_timeout=True)
 
     def close(self) -> None:
         """End the workers and free the shared memory; later calls raise."""
@@ -259,6 +281,7 @@ class AlePool:
             self._closed_because = because
         if self._finalizer is not None:
             self._v = None
+            self._inline = None  # its views of the shared block
             self._finalizer()  # idempotent
 
     def _check_open(self) -> None:
@@ -272,6 +295,9 @@ class AlePool:
 
     # --- worker protocol ---------------------------------------------------------------
     def _send(self, worker: int, msg) -> None:
+        if worker == 0 and self.inline:  # runs when its reply is waited for (`_wait`)
+            self._inline_queue.append(pickle.loads(msg) if isinstance(msg, bytes) else msg)
+            return
         try:
             if isinstance(msg, bytes):  # a step command, pickled once
                 self._conns[2 * worker].send_bytes(msg)
@@ -283,16 +309,17 @@ class AlePool:
 
     def _fail(self, worker: int, what: str, why: str):
         proc = self._procs[worker]
-        if proc.poll() is None:
-            proc.kill()  # a failed (e.g. hung) worker gets no grace period at shutdown
-        text = (
-            f"env {self.name!r}: emulator worker {worker} (pid {proc.pid}) failed during "
-            f"{what}: {why}"
-        )
+        if proc is None:
+            where = "in this process"
+        else:
+            where = f"pid {proc.pid}"
+            if proc.poll() is None:
+                proc.kill()  # a failed (e.g. hung) worker gets no grace period at shutdown
+        text = f"env {self.name!r}: emulator worker {worker} ({where}) failed during {what}: {why}"
         self._close(text)
         raise AlePoolError(text)
 
-    def _poller(self, workers: tuple[int, ...]) -> select.poll:
+    def _poller(self, workers: tuple[int, ...]) -> select.poll:  # (process workers only)
         poller = self._pollers.get(workers)
         if poller is None:
             poller = select.poll()
@@ -309,6 +336,16 @@ class AlePool:
         """
         workers = tuple(workers)
         replies: dict[int, object] = {}
+        if self.inline and 0 in workers:  # emulate worker 0's share while the others run
+            msg = self._inline_queue.popleft()
+            try:
+                replies[0] = W.handle(self._inline, msg)
+            except Exception:
+                self._fail(0, what, f"the emulator raised:\n{traceback.format_exc()}")
+            workers_waited = workers
+            workers = tuple(w for w in workers if w != 0)
+        else:
+            workers_waited = workers
         pending = {self._conns[2 * w + 1].fileno(): w for w in workers}
         timeout = max(self.timeout_s, 30.0) if start_timeout else self.timeout_s
         deadline = time.monotonic() + timeout
@@ -341,7 +378,7 @@ class AlePool:
             if time.monotonic() > deadline:
                 w = next(iter(pending.values()))
                 self._fail(w, what, f"no reply within timeout_s={timeout:g} s")
-        return [replies[w] for w in workers]
+        return [replies[w] for w in workers_waited]
 
     def _command(self, slots: np.ndarray, msg_for, what: str) -> list:
         """Send a command to the workers owning `slots`; `msg_for(worker, their_slots)`."""
@@ -595,12 +632,18 @@ class AlePool:
             self._check_open()
             self._drain()
             w = int(slot) % self.num_workers
+            if w == 0 and self.inline and kind != "raise":
+                raise ValueError(
+                    f"slot {slot} is emulated in this process (inline worker 0): only a "
+                    f"'raise' fault can be injected there, not {kind!r}"
+                )
             self._send(w, ("fault", int(slot), kind))
             self._wait([w], "inject_fault")
 
     def __repr__(self) -> str:
         state = "closed" if self.closed else ("running" if self.started else "not started")
-        return (f"AlePool(handle={self.handle}, workers={self.num_workers}, "
+        return (f"AlePool(handle={self.handle}, workers={self.num_workers}"
+                f"{' (worker 0 inline)' if self.inline else ''}, "
                 f"max_emulators={self.capacity}, {state})")
 
 

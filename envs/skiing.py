@@ -238,6 +238,8 @@ class Skiing(Environment):
     `pipeline`: let `artjax.ppo.rollout` step the batch as two half-batches in turn, one
     emulating while the policy acts on the other (`step_begin` / `step_finish`; each half
     on workers of its own); "auto" pipelines when the workers leave a core free.
+    `inline`: worker 0 is this process (`envs.ale_pool.AlePool`); "auto" where the workers
+    take every core and the rollout is not pipelined.
     """
 
     event_names = EVENT_NAMES
@@ -257,24 +259,32 @@ class Skiing(Environment):
         timeout_s: float = 60.0,
         max_frameskip: int = 4,
         pipeline: bool | str = "auto",
+        inline: bool | str = "auto",
     ):
         self.name = name
-        if pipeline not in (True, False, "auto"):
-            raise ValueError(f"pipeline must be True, False or 'auto', got {pipeline!r}")
+        for arg, value in (("pipeline", pipeline), ("inline", inline)):
+            if value not in (True, False, "auto"):
+                raise ValueError(f"{arg} must be True, False or 'auto', got {value!r}")
+        cores = _usable_cores()
         if pipeline == "auto":
             # Measured on 2 cores (benchmarks/RESULTS.md): the pipelined rollout is the
             # faster one when a core is left for the trainer (1 worker: +11-20% agent
             # steps/s), the slower one when the workers take every core (2 workers: -5 to
             # -17%: the main process's doubled callback and dispatch work then competes
             # with the emulators).
-            pipeline = int(num_workers) < _usable_cores()
+            pipeline = int(num_workers) < cores
+        if inline == "auto":
+            # Where the workers take every core and the rollout is not pipelined, the main
+            # process would only wait for them: it emulates worker 0's share instead.
+            inline = int(num_workers) >= max(cores, 2) and not pipeline
         self.pipelined = bool(pipeline)
         if not 1 <= int(max_frameskip) <= ale_pool.MAX_FRAMES:
             raise ValueError(
                 f"max_frameskip must be in 1..{ale_pool.MAX_FRAMES}, got {max_frameskip}"
             )
         self.max_frameskip = int(max_frameskip)
-        self.pool = ale_pool.AlePool(num_workers, max_emulators, timeout_s, name=name)
+        self.pool = ale_pool.AlePool(num_workers, max_emulators, timeout_s, name=name,
+                                     inline=bool(inline))
         self.initial_ram = jnp.asarray(_course_start_ram())
         self._initial_obs = observe_ram(self.initial_ram)
         fs = {"max_frameskip": self.max_frameskip}

@@ -411,7 +411,7 @@ def _wait_gone(pids, seconds=10.0):
 
 @pytest.mark.timeout(60)
 def test_closing_leaves_no_worker_processes():
-    env = envs.make("skiing", num_workers=2)
+    env = envs.make("skiing", num_workers=2, inline=False)
     env.pool.allocate(2)  # what a reset does: starts the workers and their emulators
     pids = env.pool.worker_pids
     assert len(pids) == 2 and all(_alive(p) for p in pids)
@@ -426,7 +426,7 @@ def test_closing_leaves_no_worker_processes():
 def test_the_process_ending_leaves_no_worker_processes(ending):
     code = textwrap.dedent(f"""
         import os, signal, jax, envs
-        env = envs.make("skiing", num_workers=2)
+        env = envs.make("skiing", num_workers=2, inline=False)
         env.reset(jax.random.key(0))
         print(*env.pool.worker_pids, flush=True)
         if {ending!r} == "sigkill":
@@ -667,7 +667,7 @@ def test_pipelined_halves_get_workers_of_their_own():
         e = envs.make("skiing", num_workers=2, pipeline=pipeline)
         try:
             p = e.task("target")
-            reset = jax.jit(jax.vmap(lambda k: jax.vmap(e.reset, in_axes=(0, None))(
+            reset = jax.jit(jax.vmap(lambda k, e=e, p=p: jax.vmap(e.reset, in_axes=(0, None))(
                 jax.random.split(k, 5), p)))
             _, state = reset(jax.random.split(jax.random.key(0), 2))
             slots = np.asarray(state.slot)
@@ -686,3 +686,37 @@ def test_pipelined_halves_get_workers_of_their_own():
         e.close()
     with pytest.raises(ValueError, match="pipeline must be"):
         envs.make("skiing", pipeline="yes")
+
+
+# --- worker 0 in the calling process ---------------------------------------------------------
+@pytest.mark.timeout(60)
+def test_an_inline_worker_steps_as_a_worker_process():
+    # Worker 0 emulating inside the step call gives the same trajectories as a pool of
+    # processes (the emulators are deterministic), and its faults are errors too.
+    a = envs.make("skiing", num_workers=2, inline=True, pipeline=False)
+    b = envs.make("skiing", num_workers=2, inline=False, pipeline=False)
+    try:
+        assert a.pool.inline and not b.pool.inline
+        p = a.task("target")
+        outs = []
+        for e in (a, b):
+            obs, state = _reset_fn(e, 4)(jax.random.key(8), p)
+            _, play = _player(e, 4, 200, steering, True)
+            outs.append(jax.tree.map(np.asarray, play(jax.random.key(9), obs, state, p)[1]))
+        np.testing.assert_array_equal(outs[0]["ram"], outs[1]["ram"])
+        np.testing.assert_array_equal(outs[0]["reward"], outs[1]["reward"])
+        assert len(a.pool.worker_pids) == 1 and len(b.pool.worker_pids) == 2
+        with pytest.raises(ValueError, match="emulated in this process"):
+            a.pool.inject_fault(0, "hang")  # worker 0 cannot time out: refused
+        slots, seq, _ = a.pool.allocate(2)
+        assert (slots % 2 == [0, 1]).all()
+        a.pool.inject_fault(int(slots[0]), "raise")
+        with pytest.raises(ale_pool.AlePoolError,
+                           match=r"(?s)worker 0 \(in this process\).*injected emulator fault"):
+            a.pool.step(slots, seq, np.zeros(2, bool), np.zeros((2, 4), np.int8))
+        assert a.pool.closed
+        pids = a.pool.worker_pids
+        assert _wait_gone(pids) == []
+    finally:
+        a.close()
+        b.close()
