@@ -9,7 +9,10 @@ emulator advances in ONE host call per agent step, inside the same `lax.scan` as
 policy. ALE holds the GIL while it emulates, so threads would not run in parallel; the
 emulators live in worker processes (`envs/_ale_worker.py`, started without JAX), and a
 step's inputs and outputs travel through one shared-memory block (rows indexed by slot),
-the pipes carrying only a few bytes of command per worker and step.
+the pipes carrying only a few bytes of command per worker and step. With `inline=True`
+worker 0 is the calling process itself: it emulates its share inside the step call while
+the worker processes emulate theirs (where the workers take every core, the caller would
+otherwise only wait).
 
 Handles and slots
 -----------------
