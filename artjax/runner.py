@@ -18,11 +18,14 @@ emulators, and the run continues exactly as if it had never stopped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -319,6 +322,35 @@ def _check_finite(metrics: dict, labels: list[dict], first_update: int) -> None:
         )
 
 
+@contextlib.contextmanager
+def _interrupts_between_chunks(log):
+    """Ctrl-C during a chunk stops the run when that chunk ends (the caller then saves).
+
+    Why: a host callback (Skiing's emulators) runs on the main thread, and a
+    KeyboardInterrupt raised inside it reaches the caller as a JaxRuntimeError, which would
+    skip the checkpoint; a chunk's computation cannot be cut short anyway. A second Ctrl-C
+    stops at once. Yields `interrupted() -> bool`. Outside the main thread (where signals
+    cannot be handled) it changes nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    pressed = []
+
+    def handler(signum, frame):
+        if pressed:
+            raise KeyboardInterrupt
+        pressed.append(time.monotonic())
+        log("\nCtrl-C: stopping when this chunk ends, with a checkpoint (Ctrl-C again to stop "
+            "at once, without one)")
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(pressed)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bool = True,
         local: bool = False):
     """Train `cfg` (validated first) in its run directory; resume if asked.
@@ -437,7 +469,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
         return chunks_done
 
     try:
-        with open(metrics_path, "a") as mf:
+        with open(metrics_path, "a") as mf, _interrupts_between_chunks(log) as interrupted:
             for chunk in range(start_chunk, trainer.num_chunks):
                 plan = trainer.chunk_plan(chunk)
                 t0 = time.perf_counter()
@@ -465,6 +497,8 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
                         np.asarray(metrics["return_mean"])[:, -1]).any() else None
                     bar.show(done * steps_per_chunk, done_at_start, ret,
                              final=done == trainer.num_chunks)
+                if interrupted() and done < trainer.num_chunks:
+                    raise KeyboardInterrupt
     except KeyboardInterrupt:
         chunks_done = save_current()
         log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "

@@ -176,3 +176,36 @@ def test_training_through_the_pipelined_rollout_is_deterministic(tmp_path):
                                       2 * cfg.ppo.rollout_length)
     finally:
         env.close()
+
+
+@pytest.mark.slow
+def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch, uninterrupted):
+    # Skiing's host callback runs on the main thread: a Ctrl-C there used to surface as a
+    # JaxRuntimeError and skip the checkpoint. The runner now stops when the chunk ends.
+    import os
+    import signal
+
+    from envs import ale_pool
+
+    full_state, full_dir = uninterrupted
+    out = tmp_path / "run"
+    cfg = tiny_skiing(out, checkpoint_every=10)
+    calls = []
+    collect = ale_pool.AlePool._collect
+
+    def collect_then_ctrl_c(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:  # inside chunk 1's rollout, inside the callback
+            os.kill(os.getpid(), signal.SIGINT)
+        return collect(self, *args, **kwargs)
+
+    monkeypatch.setattr(ale_pool.AlePool, "_collect", collect_then_ctrl_c)
+    logs = []
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(cfg, progress=False, log=logs.append)
+    assert any("stopping when this chunk ends" in line for line in logs)
+    assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"
+    monkeypatch.undo()
+    state, _ = runner.run(cfg, resume=True, progress=False)
+    chex.assert_trees_all_equal(state.params, full_state.params)
+    assert _rows(out) == _rows(full_dir)
