@@ -326,10 +326,11 @@ def _check_finite(metrics: dict, labels: list[dict], first_update: int) -> None:
 def _interrupts_between_chunks(log):
     """Ctrl-C during a chunk stops the run when that chunk ends (the caller then saves).
 
-    Why: a host callback (Skiing's emulators) runs on the main thread, and a
-    KeyboardInterrupt raised inside it reaches the caller as a JaxRuntimeError, which would
-    skip the checkpoint; a chunk's computation cannot be cut short anyway. A second Ctrl-C
-    stops at once. Yields `interrupted() -> bool`. Outside the main thread (where signals
+    Why: a KeyboardInterrupt raised inside a host callback (Skiing's emulators; callbacks
+    can run on the main thread) reaches the caller as a JaxRuntimeError, which skips the
+    checkpoint, and one raised while the main thread waits for a chunk throws that chunk's
+    work away (a Skiing chunk is seconds to minutes of emulation). A second Ctrl-C stops at
+    once. Yields `interrupted() -> bool`. Outside the main thread (where signals
     cannot be handled) it changes nothing.
     """
     if threading.current_thread() is not threading.main_thread():

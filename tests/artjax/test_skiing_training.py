@@ -180,8 +180,10 @@ def test_training_through_the_pipelined_rollout_is_deterministic(tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch, uninterrupted):
-    # Skiing's host callback runs on the main thread: a Ctrl-C there used to surface as a
-    # JaxRuntimeError and skip the checkpoint. The runner now stops when the chunk ends.
+    # A Ctrl-C in the middle of a chunk (here from inside the emulators' callback, during
+    # the first chunk) used to throw the chunk away, or surface as a JaxRuntimeError where
+    # the callback runs on the main thread; the runner now stops when the chunk ends and
+    # saves it. (Without the change: no checkpoint at all here.)
     import os
     import signal
 
@@ -195,7 +197,7 @@ def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch,
 
     def collect_then_ctrl_c(self, *args, **kwargs):
         calls.append(1)
-        if len(calls) == 5:  # inside chunk 1's rollout, inside the callback
+        if len(calls) == 5:  # inside the first chunk's rollout
             os.kill(os.getpid(), signal.SIGINT)
         return collect(self, *args, **kwargs)
 
