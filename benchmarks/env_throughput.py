@@ -60,6 +60,12 @@ from benchmarks.peers import jumanji_pacman  # noqa: E402
 from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
 
 
+def _checksum(x: jax.Array) -> jax.Array:
+    """A reduction of every element, so XLA must compute them all (a float32 sum: about
+    0.05 ms per 1024 USAR observations here, an int32 one three times that)."""
+    return x.astype(jnp.float32).sum()
+
+
 def jax_runner(env, params, num_envs: int, num_steps: int, devices: int = 1):
     """A jitted `key -> total reward` playing random legal actions for num_steps; with
     `devices` > 1 the env axis is sharded over that many (host) devices, so the step runs
@@ -76,10 +82,13 @@ def jax_runner(env, params, num_envs: int, num_steps: int, devices: int = 1):
         state, mask, total = carry
         k_act, k_env = jax.random.split(key)
         action = jax.random.categorical(k_act, jnp.where(mask, 0.0, -jnp.inf))
-        _, state, reward, _, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+        obs, state, reward, _, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, num_envs), state, action, params
         )
-        return (state, info["action_mask"], total + reward.sum()), None
+        # The observations and final_obs are read (a learner would), so XLA cannot drop
+        # the work of computing them; the peers compute theirs too.
+        seen = _checksum(obs) + _checksum(info["final_obs"])
+        return (state, info["action_mask"], total + reward.sum() + 0.0 * seen), None
 
     @jax.jit
     def run(key):

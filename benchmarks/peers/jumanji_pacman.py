@@ -39,7 +39,11 @@ def runner(num_envs: int, num_steps: int, env_id: str = "PacMan-v1"):
         state, mask, total = carry
         action = jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf))
         state, timestep = jax.vmap(env.step)(state, action)
-        return (state, timestep.observation.action_mask, total + timestep.reward.sum()), None
+        # Every observation field is read (a learner would), as our envs' benchmark reads
+        # theirs, so XLA computes them on both sides.
+        seen = sum(x.astype(jnp.float32).sum() for x in jax.tree.leaves(timestep.observation))
+        return (state, timestep.observation.action_mask,
+                total + timestep.reward.sum() + 0.0 * seen), None
 
     @jax.jit
     def run(key):
