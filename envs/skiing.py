@@ -232,7 +232,8 @@ def gates_resolved(prev_ram: jax.Array, ram: jax.Array) -> jax.Array:
 class Skiing(Environment):
     """`skiing`: tasks `source`, `target` (and their `_v4` emulation variants).
 
-    Constructor arguments (static, host side): `num_workers` emulator processes,
+    Constructor arguments (static, host side): `num_workers` emulator workers (processes;
+    with `inline`, worker 0 is this process),
     `max_emulators` slots (about 0.7 MB each; slots of batches no longer stepped are
     recycled), `timeout_s` for a worker's answer, `max_frameskip` frames per step at most,
     `pipeline`: let `artjax.ppo.rollout` step the batch as two half-batches in turn, one
@@ -268,7 +269,7 @@ class Skiing(Environment):
         cores = _usable_cores()
         if pipeline == "auto":
             # Measured on 2 cores (benchmarks/RESULTS.md): the pipelined rollout is the
-            # faster one when a core is left for the trainer (1 worker: +11-20% agent
+            # faster one when a core is left for the trainer (1 worker: +12-31% agent
             # steps/s), the slower one when the workers take every core (2 workers: -5 to
             # -17%: the main process's doubled callback and dispatch work then competes
             # with the emulators).
