@@ -331,9 +331,10 @@ def _interrupts_between_chunks(log):
     checkpoint, and one raised while the main thread waits for a chunk throws that chunk's
     work away (a Skiing chunk is seconds to minutes of emulation). A second Ctrl-C stops at
     once. Yields `interrupted() -> bool`. Outside the main thread (where signals
-    cannot be handled) it changes nothing.
+    cannot be handled), or where SIGINT is ignored, it changes nothing.
     """
-    if threading.current_thread() is not threading.main_thread():
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is signal.SIG_IGN):  # (a background job)
         yield lambda: False
         return
     pressed = []

@@ -151,3 +151,35 @@ def test_a_non_finite_loss_keeps_the_last_good_state_however_long_ago_it_was_sav
     with pytest.raises(runner.RunError, match="simulated"):
         runner.run(cfg, progress=False)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"
+
+
+def test_ctrl_c_stops_after_the_chunk_and_is_ignored_where_sigint_is(tmp_path, monkeypatch,
+                                                                     uninterrupted):
+    # A real SIGINT (not a raised KeyboardInterrupt) in the middle of a run: the run stops
+    # after that chunk with its checkpoint. A background job (SIGINT ignored) runs on.
+    import os
+    import signal
+
+    full_state, full_dir = uninterrupted
+    calls = {"n": 0}
+    real = runner.Progress.show
+
+    def show(self, *a, **k):
+        real(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(runner.Progress, "show", show)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(tiny_config(out, checkpoint_every=10), log=lambda *a: None)
+    assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"
+
+    calls["n"] = 0
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        state, _ = runner.run(tiny_config(tmp_path / "bg"), log=lambda *a: None)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    chex.assert_trees_all_equal(state.params, full_state.params)
