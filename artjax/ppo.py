@@ -85,7 +85,7 @@ def rollout(
     reward_fn: Callable | None = None,
     pipelined: bool | None = None,
 ):
-    """Collect `length` steps from a batch of envs. Returns `(carry, transitions, last_obs)`.
+    """Collect `length` steps from a batch of envs: `((env_state, obs, mask), transitions)`.
 
     `policy(obs, mask) -> (logits, value)` and `value_fn(obs) -> value` act on a batch.
     `action_fn(key, obs, mask, logits, sampled, step) -> (action, log_prob, advised)` may
