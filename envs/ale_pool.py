@@ -337,18 +337,15 @@ class AlePool:
         Blocks in one `poll` over the workers' reply pipes (a dead worker's pipe reads as
         EOF); every 0.25 s without a reply it also checks that the processes still live.
         """
-        workers = tuple(workers)
+        workers_waited = tuple(workers)
         replies: dict[int, object] = {}
-        if self.inline and 0 in workers:  # emulate worker 0's share while the others run
+        if self.inline and 0 in workers_waited:  # worker 0's share while the others run
             msg = self._inline_queue.popleft()
             try:
                 replies[0] = W.handle(self._inline, msg)
             except Exception:
                 self._fail(0, what, f"the emulator raised:\n{traceback.format_exc()}")
-            workers_waited = workers
-            workers = tuple(w for w in workers if w != 0)
-        else:
-            workers_waited = workers
+        workers = tuple(w for w in workers_waited if w not in replies)
         pending = {self._conns[2 * w + 1].fileno(): w for w in workers}
         timeout = max(self.timeout_s, 30.0) if start_timeout else self.timeout_s
         deadline = time.monotonic() + timeout
@@ -777,6 +774,15 @@ def pool_allocate(handle: jax.Array, key: jax.Array, first_half=None):
     )
 
 
+def _pack_step(handle, slot, seq, reset, frame_actions) -> jax.Array:
+    """One int32 row (handle, slot, seq, reset, F frame actions): a step's one operand."""
+    scalars = jnp.stack([
+        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
+        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.int32),
+    ])
+    return jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
+
+
 def pool_step(handle, slot, seq, reset, frame_actions):
     """Step callback: `(ram (128,) uint8, native reward float32)` after `frame_actions`.
 
@@ -788,11 +794,7 @@ def pool_step(handle, slot, seq, reset, frame_actions):
     `device_put` per operand and a conversion per result on every call, which with five
     operands and two results cost more than the JAX side of the whole env step.
     """
-    scalars = jnp.stack([
-        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
-        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.int32),
-    ])
-    packed = jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
+    packed = _pack_step(handle, slot, seq, reset, frame_actions)
     out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
     res = jax.pure_callback(_host_step, out, packed, vmap_method="broadcast_all")
     return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)
@@ -802,11 +804,7 @@ def pool_submit(handle, slot, seq, reset, frame_actions) -> jax.Array:
     """First half of `pool_step`: start the step on the workers and return its ticket
     (int32) at once. The emulators run while the caller's JAX code goes on (the policy of
     the other half-batch in a pipelined rollout); `pool_collect` waits for them."""
-    scalars = jnp.stack([
-        jnp.asarray(handle, jnp.int32), jnp.asarray(slot, jnp.int32),
-        jnp.asarray(seq, jnp.int32), jnp.asarray(reset, jnp.int32),
-    ])
-    packed = jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
+    packed = _pack_step(handle, slot, seq, reset, frame_actions)
     out = jax.ShapeDtypeStruct((), jnp.int32)
     return jax.pure_callback(_host_submit, out, packed, vmap_method="broadcast_all")
 
