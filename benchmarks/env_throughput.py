@@ -17,6 +17,12 @@ side in the same process.
 With `--devices N` every JAX row is timed twice: on one device, and with the env axis
 sharded over N host devices (`jax.sharding`; the step then runs on N cores). The NumPy
 peer and Jumanji run as they are (one core; a NumPy vector env has no second core to use).
+
+One device is not one core: XLA's CPU thread pool has a thread per usable core and splits
+a step's work over them. `--pin-core` pins the process to one core before JAX starts
+(XLA sizes its pool from the affinity mask), so every row is a one-core measurement, as
+the NumPy peer's is; on this 2-core machine the pinned USAR step was also faster (1.23M vs
+1.04M steps/s at 1024 envs: the threads' hand-overs cost more than they gain here).
 """
 
 from __future__ import annotations
@@ -41,6 +47,13 @@ def _devices_in(argv) -> int:
             return int(a.split("=", 1)[1])
     return 1
 
+
+PINNED = False
+if __name__ == "__main__" and "--pin-core" in sys.argv:
+    if _devices_in(sys.argv) > 1:
+        raise SystemExit("--pin-core runs on one core: it cannot shard over --devices")
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})  # before JAX sizes its pool
+    PINNED = True
 
 if __name__ == "__main__" and _devices_in(sys.argv) > 1:
     _flag = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
@@ -181,7 +194,14 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--devices", type=int, default=1,
                     help="also time every JAX env with its env axis sharded over this many "
                          "host devices (one per core; the peers use one core)")
+    ap.add_argument("--pin-core", action="store_true",
+                    help="run on one core (the process pinned before JAX starts): every row "
+                         "a one-core measurement, as the peers' are")
     args = ap.parse_args(argv)
+    if args.pin_core and not PINNED:
+        raise SystemExit("--pin-core must be given on the command line (the pinning happens "
+                         "before JAX starts)")
+    cores = len(os.sched_getaffinity(0))
     sizes = [int(s) for s in args.sizes.split(",")]
     if args.devices > len(jax.devices()):
         raise SystemExit(f"--devices {args.devices}: JAX sees {len(jax.devices())} device(s); "
@@ -225,8 +245,11 @@ def main(argv=None) -> list[dict]:
                 rows.append(wide)
                 print(f"{'jax, ' + str(args.devices) + ' devices':>16} {name:>11} {n:>6} "
                       f"{wide['steps_per_s']:>12,.0f} {wide['compile_s']:>10.2f}")
+    for r in rows:  # the cores the process could use (the peers use one of them)
+        r["cores"] = cores
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
+        args.json.write_text(json.dumps({"machine": machine(), "cores": cores, "rows": rows},
+                                        indent=1))
     return rows
 
 

@@ -78,6 +78,7 @@ def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
     return {"impl": "jax" if devices == 1 else f"jax, {devices} devices", "network": network,
             "seeds": seeds, "devices": devices, "padded_seeds": total,
             "steps_per_s": seeds * cfg.ppo.batch_size / per_update,
+            "batch_size": cfg.ppo.batch_size,
             "first_update_s": first, "update_s": times,
             "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
             "flops_per_step_factor": 1.5 + 3 * cfg.ppo.num_epochs}
@@ -99,7 +100,51 @@ def one_torch(network: str, updates: int) -> dict:
             "flops_per_step_factor": 1 + 3 * 4}
 
 
+def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
+    """The seeds split over `processes` JAX processes run at once, each pinned to a core
+    of its own before JAX starts (XLA sizes its thread pool from the affinity mask, so
+    each runs single-threaded): `one_jax` rows summed. On this 2-core machine one pinned
+    process ran these programs 1.2-1.3x faster than XLA's two threads did one process.
+    Steps/s is the job's: all seeds' steps per update over the slowest process's update
+    time (a process with fewer seeds finishes earlier and then idles its core; the sum of
+    the processes' rates would overstate an uneven split). First update and peak RSS:
+    their maxima."""
+    import os
+
+    cores = sorted(os.sched_getaffinity(0))
+    if processes > len(cores):
+        raise ValueError(f"--processes {processes}: only {len(cores)} cores to pin them to")
+    shares = [seeds // processes + (i < seeds % processes) for i in range(processes)]
+    procs = []
+    for i, share in enumerate(s for s in shares if s):
+        cmd = [sys.executable, __file__, "--one", "jax", "--network", network,
+               "--seeds", str(share), "--updates", str(updates)]
+        procs.append(subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, text=True,
+            preexec_fn=lambda core=cores[i]: os.sched_setaffinity(0, {core})))
+    rows = []
+    for proc in procs:
+        out, _ = proc.communicate()
+        if proc.returncode:
+            raise RuntimeError(f"a pinned process exited {proc.returncode}")
+        rows.append(json.loads(out.strip().splitlines()[-1]))
+
+    def median(xs):
+        return sorted(xs)[len(xs) // 2]  # as `one_jax` takes it
+
+    batch = rows[0]["batch_size"]
+    return {**rows[0], "impl": f"jax, {len(rows)} pinned processes", "seeds": seeds,
+            "devices": 1, "processes": len(rows), "shares": [r["seeds"] for r in rows],
+            "steps_per_s": seeds * batch / max(median(r["update_s"]) for r in rows),
+            "steps_per_s_summed": sum(r["steps_per_s"] for r in rows),
+            "first_update_s": max(r["first_update_s"] for r in rows),
+            "update_s": [r["update_s"] for r in rows],
+            "peak_rss_mb": max(r["peak_rss_mb"] for r in rows)}
+
+
 def measure(args) -> dict:
+    if args.one == "pinned":
+        return pinned(args.network, args.seeds, args.processes, args.updates)
     if args.one == "jax":
         row = one_jax(args.network, args.seeds, args.updates, args.devices)
     elif args.one == "torch":
@@ -115,7 +160,9 @@ def main(argv=None):
     ap.add_argument("--regimes", default="objects,authors_cnn")
     ap.add_argument("--updates", type=int, default=3, help="timed updates per measurement")
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--one", choices=("jax", "torch", "matmul"), help=argparse.SUPPRESS)
+    ap.add_argument("--one", choices=("jax", "pinned", "torch", "matmul"),
+                    help=argparse.SUPPRESS)
+    ap.add_argument("--processes", type=int, default=2, help=argparse.SUPPRESS)
     ap.add_argument("--network", default="objects", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--devices", type=int, default=1, help=argparse.SUPPRESS)
@@ -144,9 +191,10 @@ def main(argv=None):
         # devices (this machine's 2 cores; padded to 6), and one seed per host device
         # (XLA runs the 5 device programs on its threads: small per-seed matmuls instead
         # of batched ones, which XLA:CPU runs no faster per element).
+        # The last row: the seeds over 2 processes pinned to a core each (`pinned`).
         plan = [("torch", 1, 1), ("jax", 1, 1)]
-        plan += ([("jax", 5, 1), ("jax", 5, 2), ("jax", 5, 5)] if network == "objects"
-                 else [("jax", 2, 2)])
+        plan += ([("jax", 5, 1), ("jax", 5, 2), ("jax", 5, 5), ("pinned", 5, 1)]
+                 if network == "objects" else [("jax", 2, 2), ("pinned", 2, 1)])
         updates = args.updates if network == "objects" else 1
         base = None
         for impl, seeds, devices in plan:

@@ -77,16 +77,18 @@ def machine_lines(s: dict) -> list[str]:
 def env_rows(part: dict) -> tuple[list[str], dict]:
     rows = part.get("rows", [])
     by = {}
-    for r in rows:
-        by.setdefault(r["num_envs"], {})[(r["impl"], r["env"], r.get("devices", 1))] = r
+    for r in rows:  # `cores`: the cores the run could use (1: pinned, `--pin-core`)
+        key = (r["impl"], r["env"], r.get("devices", 1), r.get("cores"))
+        by.setdefault(r["num_envs"], {})[key] = r
     out = []
     for n in sorted(by):
         g = by[n]
-        numpy = g.get(("numpy+gymnasium", "usar", 1))
-        jum = g.get(("jumanji", "PacMan-v1", 1))
-        for (impl, env, devices), r in sorted(g.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+        for (impl, env, devices, cores), r in sorted(
+                g.items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][3] or 0)):
             if impl != "jax":
                 continue
+            numpy = g.get(("numpy+gymnasium", "usar", 1, cores))  # the same run's peers
+            jum = g.get(("jumanji", "PacMan-v1", 1, cores))
             peer, ratio = "-", None
             if env == "usar" and numpy:
                 peer, ratio = f"NumPy+gymnasium USAR {numpy['steps_per_s']:,.0f}", \
@@ -94,28 +96,46 @@ def env_rows(part: dict) -> tuple[list[str], dict]:
             elif env == "pacman" and jum and devices == 1:  # Jumanji runs on one device
                 peer, ratio = f"Jumanji PacMan-v1 {jum['steps_per_s']:,.0f}", \
                     r["steps_per_s"] / jum["steps_per_s"]
-            out.append([env, f"{n:,}", devices, _f(r["steps_per_s"]), peer,
-                        f"**{ratio:.1f}x**" if ratio else "-", _f(r["compile_s"], "{:.1f}")])
+            out.append([env, f"{n:,}", devices, cores if cores else "-", _f(r["steps_per_s"]),
+                        peer, f"**{ratio:.1f}x**" if ratio else "-",
+                        _f(r["compile_s"], "{:.1f}")])
     # The target: USAR vs the NumPy peer at ENV_TARGET_ENVS (else the largest batch run), on
-    # one device as the peer has one core; the sharded row beside it.
-    with_peer = [n for n in by if ("numpy+gymnasium", "usar", 1) in by[n]
-                 and ("jax", "usar", 1) in by[n]]
+    # one device with the fewest cores (pinned to one where measured: the peer has one); the
+    # sharded row beside it.
+    def one_device(g):
+        keys = [k for k in g if k[:3] == ("jax", "usar", 1)
+                and ("numpy+gymnasium", "usar", 1, k[3]) in g]
+        return min(keys, key=lambda k: k[3] or 0) if keys else None
+
+    with_peer = [n for n in by if one_device(by[n])]
     target = {}
     if with_peer:
         n = ENV_TARGET_ENVS if ENV_TARGET_ENVS in with_peer else max(with_peer)
-        peer_sps = by[n][("numpy+gymnasium", "usar", 1)]["steps_per_s"]
-        target = {"envs": n, "ratio": by[n][("jax", "usar", 1)]["steps_per_s"] / peer_sps}
-        wide = [r for (impl, env, d), r in by[n].items() if impl == "jax" and env == "usar"
-                and d > 1]
+        key = one_device(by[n])
+        peer_sps = by[n][("numpy+gymnasium", "usar", 1, key[3])]["steps_per_s"]
+        target = {"envs": n, "ratio": by[n][key]["steps_per_s"] / peer_sps, "cores": key[3]}
+        wide = [(r, by[n].get(("numpy+gymnasium", "usar", 1, c))) for (i, e, d, c), r
+                in by[n].items() if i == "jax" and e == "usar" and d > 1]
+        wide = [(r, p) for r, p in wide if p]
         if wide:
-            target["wide"] = (wide[0]["devices"], wide[0]["steps_per_s"] / peer_sps)
+            r, p = wide[0]
+            target["wide"] = (r["devices"], r["steps_per_s"] / p["steps_per_s"])
     lines = [f"Command: `{part.get('command', '')}` (JAX: median of the timed runs after a "
-             "compiling one; random legal actions, auto-reset included; `devices` > 1: the env "
-             "axis sharded over that many host devices, one per core, the peers on one core).",
-             ""]
-    lines += _table(["env", "envs", "devices", "JAX steps/s", "peer steps/s", "JAX / peer",
-                     "JAX compile s"], out)
+             "compiling one; random legal actions, auto-reset included; `cores`: the cores "
+             "the run could use, 1 = the process pinned to one core before JAX started, so "
+             "XLA ran on one thread; `devices` > 1: the env axis sharded over that many host "
+             "devices, one per core; each JAX row against the peers of its own run, which "
+             "use one core).", ""]
+    lines += _table(["env", "envs", "devices", "cores", "JAX steps/s", "peer steps/s",
+                     "JAX / peer", "JAX compile s"], out)
     return lines, target
+
+
+def _layout(row: dict) -> str:
+    """How a JAX row ran: its devices in one process, or its pinned processes."""
+    if row.get("processes"):
+        return f"{row['processes']} pinned processes"
+    return f"{row.get('devices', 1)} device(s)"
 
 
 def ppo_rows(part: dict) -> tuple[list[str], dict]:
@@ -216,17 +236,24 @@ def skiing_rows(part: dict) -> list[str]:
     rows = [[r["workers"], r.get("rollout", "plain"), _f(r.get("rollout_sps")),
              _f(r.get("loop_sps")),
              _f(None if r.get("overhead") is None else 100 * r["overhead"], "{:+.1f}%"),
-             speed_up(r["cells"]), r["cells"].get("rollout step: host + outside (ms)", "-")]
+             speed_up(r["cells"]), r["cells"].get("rollout step: host + outside (ms)", "-"),
+             _f(r.get("policy_loop_sps")),
+             _f(None if r.get("vs_policy_loop") is None else 100 * r["vs_policy_loop"],
+                "{:+.1f}%")]
             for r in part.get("rows", [])]
     lines = [f"Command: `{part.get('command', '')}` ({part.get('header', '')}). Overhead: the "
              "jitted PPO rollout (JAX policy, the emulators behind `pure_callback`; `plain` one "
              "host call per step, `pipelined` two half-batches in turn, one emulating while the "
              "policy acts on the other) against the same frames stepped from a Python loop. "
-             "Speed-ups against 1 worker's plain rollout (the loop's: 1 worker's loop).", ""]
+             "Speed-ups against 1 worker's plain rollout (the loop's: 1 worker's loop). The "
+             "bare loop pays for emulation only; the policy loop is the host-driven design a "
+             "trainer would use instead (the same frames, a jitted policy called and waited "
+             "for every step), and `vs policy loop` the rollout's time against it.", ""]
     lines += _table(["workers", "rollout", "jitted rollout (agent steps/s)",
                      "Python loop, same frames", "callback overhead",
                      "speed-up vs 1 worker (rollout / loop)",
-                     "rollout step: host + outside (ms)"], rows)
+                     "rollout step: host + outside (ms)", "policy loop (agent steps/s)",
+                     "vs policy loop"], rows)
     return lines
 
 
@@ -253,13 +280,13 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
     if ppo_t is not None:
         c5 = ppo_t["compact5"]
         rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
-                     f"{c5['ratio_vs_torch']:.2f}x (best 5-seed row: {c5.get('devices', 1)} "
-                     "device(s))" if c5 else "not measured",
+                     f"{c5['ratio_vs_torch']:.2f}x (best 5-seed row: {_layout(c5)})"
+                     if c5 else "not measured",
                      _speed(c5["ratio_vs_torch"] >= 20 if c5 else None)])
         cnn, cp = ppo_t["cnn"], ppo_t["cnn_peak"]
         rows.append(["PPO, paper-sized network: >= 3x the torch peer",
                      f"{cnn['ratio_vs_torch']:.2f}x (best JAX row: {cnn['seeds']} seed(s), "
-                     f"{cnn.get('devices', 1)} device(s))" if cnn else "not measured",
+                     f"{_layout(cnn)})" if cnn else "not measured",
                      _speed(cnn["ratio_vs_torch"] >= 3 if cnn else None)])
         rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
                      f"{100 * cp['fraction_of_matmul_peak']:.1f}%" if cp else "not measured",
@@ -267,11 +294,12 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
     if env_t is not None:
         measured = "not measured"
         if env_t:
-            measured = f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs, 1 device"
+            where = ("pinned to one core, as the peer" if env_t.get("cores") == 1
+                     else "1 device (XLA's threads on every core)")
+            measured = f"{env_t['ratio']:.1f}x at {env_t['envs']:,} envs, {where}"
             if "wide" in env_t:
                 d, ratio = env_t["wide"]
-                measured += (f" (the peer's one core; with the envs over {d} devices, "
-                             f"{d} cores: {ratio:.1f}x)")
+                measured += f" (with the envs over {d} devices, {d} cores: {ratio:.1f}x)"
         rows.append(["Env stepping (USAR): >= 50x the NumPy peer", measured,
                      _speed(env_t["ratio"] >= 50 if env_t else None)])
     if art_t is not None:

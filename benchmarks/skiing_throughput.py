@@ -14,6 +14,13 @@ Two questions about the host bridge (`envs/ale_pool.py`):
      With 2 workers also the pool whose worker 0 is the main process itself (`inline`: it
      emulates its share inside the step call instead of waiting for a second process).
 
+The bare loop pays for emulation only, so the overhead above also counts the policy's own
+work (a forward pass and a sample a step), which any trainer pays. The `policy loop` column
+is the host-driven design such a trainer would use instead of the callback: the same pool
+stepped from Python, a jitted policy (RAM features, the same MLP, a categorical sample)
+called and waited for on every step, the frames again the rollout's (so the emulation is
+the same); `vs policy loop` is the jitted rollout's time over that loop's, minus 1.
+
 Sticky actions are off here (frame skip 4) so the replay's frames are the actions
 repeated; the emulation cost does not depend on that. The setups take turns within every
 repeat (rollout, then its replay, for each), so each ratio compares runs made side by side,
@@ -97,9 +104,23 @@ def make_rollout(env, params, num_seeds: int, num_envs: int, num_steps: int,
     return jax.jit(jax.vmap(reset_seed)), jax.jit(jax.vmap(play_seed, in_axes=(0, 0, 0, None)))
 
 
-def replay(pool, actions, done, slots, seq0, first_reset):
+def make_host_policy(weights):
+    """A jitted `(key, ram (B, 128)) -> actions (B,)`: the rollout's policy (RAM
+    features, the MLP, a categorical sample) as a host-driven loop would call it."""
+
+    @jax.jit
+    def act(key, ram):
+        logits = mlp(weights, jax.vmap(sk.observe_ram)(ram))
+        return jax.random.categorical(key, logits)
+
+    return act
+
+
+def replay(pool, actions, done, slots, seq0, first_reset, policy=None, ram0=None):
     """Step the pool from Python with the rollout's actions and auto-resets:
-    `(seconds, last RAM)`.
+    `(seconds, last RAM)`. With `policy` (`make_host_policy`), every step first calls it
+    on the latest RAM (`ram0` before the first step) and waits for its actions, which are
+    then discarded for the recorded ones, so the frames stay the rollout's.
 
     `actions`, `done`: (seeds, envs, steps) as the vmapped rollout returns them."""
     t_steps = actions.shape[2]
@@ -109,8 +130,12 @@ def replay(pool, actions, done, slots, seq0, first_reset):
     seq = seq0.reshape(-1).astype(np.int64)
     frames = np.repeat(actions[..., None], FRAMESKIP, axis=-1).astype(np.int8)
     reset = first_reset
+    ram = ram0
+    keys = jax.random.split(jax.random.key(7), t_steps) if policy is not None else None
     start = time.perf_counter()
     for t in range(t_steps):
+        if policy is not None:
+            np.asarray(policy(keys[t], ram))  # the host needs the actions before it steps
         ram, _ = pool.step(slots, seq, reset, frames[t])
         seq = seq + 1
         reset = done[t]
@@ -141,6 +166,7 @@ class Setup:
         reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps,
                                         pipelined)
         self.weights = mlp_init(jax.random.key(0))
+        self.host_policy = make_host_policy(self.weights)
         t0 = time.perf_counter()
         self.obs, self.state = reset(self.keys(0))  # starts the workers, makes the emulators
         (self.obs, self.state), _ = jax.block_until_ready(
@@ -159,6 +185,7 @@ class Setup:
         # same states on emulators of its own.
         blobs = pool.get_states(np.asarray(self.state.slot).reshape(-1))
         first_reset = np.asarray(self.state.needs_reset).reshape(-1)
+        ram0 = np.asarray(self.state.ram).reshape(-1, 128)
         c0, h0, t0 = cpu_seconds(pool.worker_pids), pool.host_seconds, time.perf_counter()
         (self.obs, self.state), (actions, done) = jax.block_until_ready(
             self.play(self.keys(i + 2), self.obs, self.state, self.weights)
@@ -166,14 +193,22 @@ class Setup:
         jax_s = time.perf_counter() - t0
         host_s = pool.host_seconds - h0
         busy = (cpu_seconds(pool.worker_pids) - c0) / jax_s
+        actions, done = np.asarray(actions), np.asarray(done)
+        going = ~done[:, :, -1].reshape(-1)  # (an ended episode shows the start)
+        final_ram = np.asarray(self.state.ram).reshape(-1, 128)
         slots, seq = pool.set_states(blobs)
-        py_s, ram = replay(pool, np.asarray(actions), np.asarray(done), slots, seq,
-                           first_reset)
-        going = ~np.asarray(done)[:, :, -1].reshape(-1)  # (an ended episode shows the start)
-        if not np.array_equal(ram[going], np.asarray(self.state.ram).reshape(-1, 128)[going]):
+        py_s, ram = replay(pool, actions, done, slots, seq, first_reset)
+        if not np.array_equal(ram[going], final_ram[going]):
             raise AssertionError("the Python replay diverged from the jitted rollout")
-        row = dict(jax_s=jax_s, py_s=py_s, busy=busy, host_ms=1e3 * host_s / n,
-                   outside_ms=1e3 * (jax_s - host_s) / n, loop_ms=1e3 * py_s / n)
+        slots, seq = pool.set_states(blobs)
+        np.asarray(self.host_policy(jax.random.key(0), ram0))  # compiled before the clock
+        policy_s, ram = replay(pool, actions, done, slots, seq, first_reset,
+                               self.host_policy, ram0)
+        if not np.array_equal(ram[going], final_ram[going]):
+            raise AssertionError("the policy loop's replay diverged from the jitted rollout")
+        row = dict(jax_s=jax_s, py_s=py_s, policy_s=policy_s, busy=busy,
+                   host_ms=1e3 * host_s / n, outside_ms=1e3 * (jax_s - host_s) / n,
+                   loop_ms=1e3 * py_s / n)
         self.rows.append(row)
         return row
 
@@ -202,7 +237,9 @@ def measure_all(args) -> list[dict]:
                  compile_s=st.compile_s, jax_sps=n / med["jax_s"],
                  py_sps=n / med["py_s"], busy=med["busy"], host_ms=med["host_ms"],
                  outside_ms=med["outside_ms"], loop_ms=med["loop_ms"],
-                 overhead=statistics.median(x["jax_s"] / x["py_s"] - 1 for x in st.rows))
+                 overhead=statistics.median(x["jax_s"] / x["py_s"] - 1 for x in st.rows),
+                 policy_sps=n / med["policy_s"],
+                 vs_policy=statistics.median(x["jax_s"] / x["policy_s"] - 1 for x in st.rows))
         if base is not None:
             r["speedup_jax"] = statistics.median(
                 b["jax_s"] / x["jax_s"] for b, x in zip(base.rows, st.rows, strict=True))
@@ -237,15 +274,17 @@ def main(argv=None) -> None:
           "| Python loop, same frames (steps/s) "
           "| callback overhead | speed-up vs 1 worker, plain (rollout / loop) "
           "| rollout step: host + outside (ms) | loop step (ms) "
-          "| worker CPU s per wall s (rollout) | compile + warm-up (s) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| worker CPU s per wall s (rollout) | compile + warm-up (s) "
+          "| policy loop: Python loop + jitted policy (steps/s) | vs policy loop |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         speed = (f"{r['speedup_jax']:.2f}x / {r['speedup_py']:.2f}x"
                  if "speedup_jax" in r else "n/a")
         print(f"| {r['workers']} | {r['rollout']} | {r['jax_sps']:,.0f} | {r['py_sps']:,.0f} | "
               f"{100 * r['overhead']:+.1f}% | {speed} | "
               f"{r['host_ms']:.2f} + {r['outside_ms']:.2f} | {r['loop_ms']:.2f} | "
-              f"{r['busy']:.2f} | {r['compile_s']:.1f} |")
+              f"{r['busy']:.2f} | {r['compile_s']:.1f} | {r['policy_sps']:,.0f} | "
+              f"{100 * r['vs_policy']:+.1f}% |")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ seeds-over-devices rows must be set before JAX starts):
 
 - env stepping: `env_throughput.py` (JAX envs, the NumPy USAR peer, Jumanji's PacMan);
 - PPO: `ppo_throughput.py --one ...` per row (the torch peer, JAX with 1 and 5 seeds, the
-  5 seeds over 1, 2 and 5 host devices; the authors' CNN), and the float32 matmul peak;
+  5 seeds over 1, 2 and 5 host devices and over 2 processes pinned to a core each; the
+  authors' CNN), and the float32 matmul peak;
 - the ART pipeline: `art_pipeline.py` per env (compile time per method, recompilation,
   the split of an ART run into fitting, student and teacher adaptation);
 - Skiing's callback overhead: `skiing_throughput.py`, its Markdown table parsed.
@@ -116,29 +117,41 @@ class Suite:
 
     # --- env stepping ---------------------------------------------------------------------
     def env_stepping(self) -> dict:
-        a, out = self.args, self.tmp / "env.json"
+        """Two runs: pinned to one core (`--pin-core`: the one-core rows the target is
+        judged on, as the peers have one core) and on every core, with the env axis also
+        sharded over 2 host devices."""
+        a = self.args
         if a.quick:
-            extra = ["--envs", "usar,navigation,pacman", "--sizes", "64", "--steps", "10",
-                     "--peer-steps", "2"]
+            common = ["--envs", "usar,navigation,pacman", "--sizes", "64", "--steps", "10",
+                      "--peer-steps", "2"]
+            runs = [("pinned", ["--pin-core"])]
         else:
-            extra = ["--envs", "usar,usar10,navigation,pacman", "--sizes", "64,256,1024,4096",
-                     "--steps", "200", "--peer-steps", "20", "--devices", "2"]
-        wall, rss, _ = self.script("env_throughput.py", *extra, "--repeats", a.repeats,
-                                   "--json", out)
-        data = json.loads(out.read_text())
-        return {"command": f"python benchmarks/env_throughput.py {' '.join(extra)} "
-                           f"--repeats {a.repeats}",
-                "wall_s": wall, "peak_rss_mb": rss, **data}
+            common = ["--envs", "usar,usar10,navigation,pacman", "--sizes", "64,256,1024,4096",
+                      "--steps", "200", "--peer-steps", "20"]
+            runs = [("pinned", ["--pin-core"]), ("all cores", ["--devices", "2"])]
+        rows, commands, wall, rss, data = [], [], 0.0, 0.0, {}
+        for name, extra in runs:
+            out = self.tmp / f"env_{name.replace(' ', '_')}.json"
+            w, r, _ = self.script("env_throughput.py", *common, *extra, "--repeats", a.repeats,
+                                  "--json", out, log=f"env_{name.replace(' ', '_')}.log")
+            data = json.loads(out.read_text())
+            rows += data["rows"]
+            wall, rss = wall + w, max(rss, r)
+            commands.append(f"python benchmarks/env_throughput.py {' '.join(common)} "
+                            f"{' '.join(extra)} --repeats {a.repeats}")
+        return {"command": "; ".join(commands), "wall_s": wall, "peak_rss_mb": rss,
+                "machine": data.get("machine"), "rows": rows}
 
     # --- PPO ------------------------------------------------------------------------------
     def ppo_plan(self):
         """(network, impl, seeds, devices) rows, as ppo_throughput.py's own plan."""
         if self.args.quick:
             return [("objects", "torch", 1, 1), ("objects", "jax", 1, 1)]
+        # `pinned`: the seeds over 2 processes, each pinned to a core (devices: 1 each).
         plan = [("objects", "torch", 1, 1), ("objects", "jax", 1, 1), ("objects", "jax", 5, 1),
-                ("objects", "jax", 5, 2), ("objects", "jax", 5, 5)]
+                ("objects", "jax", 5, 2), ("objects", "jax", 5, 5), ("objects", "pinned", 5, 1)]
         plan += [("authors_cnn", "torch", 1, 1), ("authors_cnn", "jax", 1, 1),
-                 ("authors_cnn", "jax", 2, 2)]
+                 ("authors_cnn", "jax", 2, 2), ("authors_cnn", "pinned", 2, 1)]
         return plan
 
     def ppo(self) -> dict:
@@ -259,7 +272,9 @@ def parse_skiing(text: str) -> list[dict]:
         rows.append({"cells": cells, "workers": int(cells["workers"]),
                      "rollout": cells.get("rollout", "plain"),
                      "rollout_sps": num("jitted rollout"), "loop_sps": num("Python loop"),
-                     "overhead": num("callback overhead", percent=True)})
+                     "overhead": num("callback overhead", percent=True),
+                     "policy_loop_sps": num("policy loop"),
+                     "vs_policy_loop": num("vs policy loop", percent=True)})
     return rows
 
 

@@ -128,16 +128,45 @@ def test_missing_parts_and_errors_are_reported_not_fatal():
 
 
 @pytest.mark.timeout(60)
+def test_env_target_is_judged_on_the_pinned_run_against_its_own_peer():
+    s = fake_suite()
+    rows = []
+    for cores, jax_sps, peer_sps, devices in ((1, 1.2e6, 4e4, 1), (2, 1.0e6, 5e4, 1),
+                                              (2, 1.5e6, 5e4, 2)):
+        rows.append({"impl": "jax", "env": "usar", "num_envs": 1024, "devices": devices,
+                     "cores": cores, "steps_per_s": jax_sps, "compile_s": 2.0})
+        if devices == 1:
+            rows.append({"impl": "numpy+gymnasium", "env": "usar", "num_envs": 1024,
+                         "cores": cores, "steps_per_s": peer_sps, "compile_s": 0.0})
+    s["parts"]["env"]["rows"] = rows
+    s["parts"]["ppo"]["rows"].append(
+        {"impl": "jax, 2 pinned processes", "network": "objects", "seeds": 5, "devices": 1,
+         "processes": 2, "steps_per_s": 2e5, "first_update_s": 5.0,
+         "fraction_of_matmul_peak": 0.4, "ratio_vs_torch": 14.0, "peak_rss_mb": 700})
+    body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
+    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    # 1.2M / 40k (the pinned run's own peer), not 1.0M / 50k; the sharded row vs its peer.
+    assert "30.0x at 1,024 envs, pinned to one core, as the peer" in targets
+    assert "with the envs over 2 devices, 2 cores: 30.0x" in targets
+    assert "14.00x (best 5-seed row: 2 pinned processes)" in targets
+    table = body.split("### Environment stepping", 1)[1].split("###", 1)[0]
+    assert "| usar | 1,024 | 1 | 1 | 1,200,000 | NumPy+gymnasium USAR 40,000 | **30.0x** |" in table
+    assert "| usar | 1,024 | 1 | 2 | 1,000,000 | NumPy+gymnasium USAR 50,000 | **20.0x** |" in table
+
+
+@pytest.mark.timeout(60)
 def test_skiing_table_is_parsed_from_the_scripts_output():
     out = ("\nALE Skiing, 2 seeds\n\n| workers | rollout | jitted rollout (agent steps/s) "
-           "| Python loop | callback overhead | speed-up |\n|---|---|---|---|---|---|\n"
-           "| 1 | plain | 1,949 | 2,528 | +29.7% | 1.00x / 1.00x |\n"
-           "| 2 | pipelined | 2,893 | 3,915 | -3.5% | x |\n")
+           "| Python loop | callback overhead | speed-up | policy loop: Python loop + jitted "
+           "policy (steps/s) | vs policy loop |\n|---|---|---|---|---|---|---|---|\n"
+           "| 1 | plain | 1,949 | 2,528 | +29.7% | 1.00x / 1.00x | 2,001 | -2.6% |\n"
+           "| 2 | pipelined | 2,893 | 3,915 | -3.5% | x | 2,700 | +7.1% |\n")
     rows = suite.parse_skiing(out)
     assert [r["workers"] for r in rows] == [1, 2]
     assert [r["rollout"] for r in rows] == ["plain", "pipelined"]
     assert rows[0]["rollout_sps"] == 1949 and rows[0]["loop_sps"] == 2528
     assert rows[0]["overhead"] == pytest.approx(0.297) and rows[1]["overhead"] == -0.035
+    assert rows[0]["policy_loop_sps"] == 2001 and rows[1]["vs_policy_loop"] == pytest.approx(0.071)
     assert suite.parse_skiing("no table here") == []
 
 
