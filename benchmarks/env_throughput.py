@@ -19,10 +19,10 @@ sharded over N host devices (`jax.sharding`; the step then runs on N cores). The
 peer and Jumanji run as they are (one core; a NumPy vector env has no second core to use).
 
 One device is not one core: XLA's CPU thread pool has a thread per usable core and splits
-a step's work over them. `--pin-core` pins the process to one core before JAX starts
-(XLA sizes its pool from the affinity mask), so every row is a one-core measurement, as
-the NumPy peer's is; on this 2-core machine the pinned USAR step was also faster (1.23M vs
-1.04M steps/s at 1024 envs: the threads' hand-overs cost more than they gain here).
+a step's large loops over them (on this 2-core machine USAR at 4096 envs ran 1.4x faster on
+one device with both cores usable than pinned to one; at 1024 envs about the same).
+`--pin-core` pins the process to one core before JAX starts (XLA sizes its pool from the
+affinity mask), so every row is a one-core measurement, as the NumPy peer's is.
 """
 
 from __future__ import annotations
