@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -109,8 +110,6 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     time (a process with fewer seeds finishes earlier and then idles its core; the sum of
     the processes' rates would overstate an uneven split). First update and peak RSS:
     their maxima."""
-    import os
-
     cores = sorted(os.sched_getaffinity(0))
     if processes > len(cores):
         raise ValueError(f"--processes {processes}: only {len(cores)} cores to pin them to")
@@ -172,8 +171,6 @@ def main(argv=None):
         return
 
     def sub(*extra, devices=1):
-        import os
-
         from artjax import parallel
 
         env = dict(os.environ)
@@ -191,10 +188,13 @@ def main(argv=None):
         # devices (this machine's 2 cores; padded to 6), and one seed per host device
         # (XLA runs the 5 device programs on its threads: small per-seed matmuls instead
         # of batched ones, which XLA:CPU runs no faster per element).
-        # The last row: the seeds over 2 processes pinned to a core each (`pinned`).
+        # The last row: the seeds over 2 processes pinned to a core each (`pinned`), where
+        # there are 2 cores.
         plan = [("torch", 1, 1), ("jax", 1, 1)]
         plan += ([("jax", 5, 1), ("jax", 5, 2), ("jax", 5, 5), ("pinned", 5, 1)]
                  if network == "objects" else [("jax", 2, 2), ("pinned", 2, 1)])
+        if len(os.sched_getaffinity(0)) < 2:
+            plan = [p for p in plan if p[0] != "pinned"]
         updates = args.updates if network == "objects" else 1
         base = None
         for impl, seeds, devices in plan:

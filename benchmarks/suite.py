@@ -147,11 +147,15 @@ class Suite:
         """(network, impl, seeds, devices) rows, as ppo_throughput.py's own plan."""
         if self.args.quick:
             return [("objects", "torch", 1, 1), ("objects", "jax", 1, 1)]
-        # `pinned`: the seeds over 2 processes, each pinned to a core (devices: 1 each).
+        # `pinned`: the seeds over 2 processes, each pinned to a core (devices: 1 each),
+        # where there are 2 cores to pin them to.
+        two_cores = len(os.sched_getaffinity(0)) >= 2
         plan = [("objects", "torch", 1, 1), ("objects", "jax", 1, 1), ("objects", "jax", 5, 1),
-                ("objects", "jax", 5, 2), ("objects", "jax", 5, 5), ("objects", "pinned", 5, 1)]
+                ("objects", "jax", 5, 2), ("objects", "jax", 5, 5)]
+        plan += [("objects", "pinned", 5, 1)] if two_cores else []
         plan += [("authors_cnn", "torch", 1, 1), ("authors_cnn", "jax", 1, 1),
-                 ("authors_cnn", "jax", 2, 2), ("authors_cnn", "pinned", 2, 1)]
+                 ("authors_cnn", "jax", 2, 2)]
+        plan += [("authors_cnn", "pinned", 2, 1)] if two_cores else []
         return plan
 
     def ppo(self) -> dict:

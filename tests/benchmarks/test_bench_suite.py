@@ -155,6 +155,18 @@ def test_env_target_is_judged_on_the_pinned_run_against_its_own_peer():
 
 
 @pytest.mark.timeout(60)
+def test_pinned_rows_only_where_there_are_two_cores_to_pin_to(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    s = suite.Suite(SimpleNamespace(quick=False, logs=str(tmp_path)))
+    monkeypatch.setattr(suite.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert {net for net, impl, *_ in s.ppo_plan() if impl == "pinned"} == {"objects",
+                                                                           "authors_cnn"}
+    monkeypatch.setattr(suite.os, "sched_getaffinity", lambda pid: {0})
+    assert all(impl != "pinned" for _, impl, *_ in s.ppo_plan())
+
+
+@pytest.mark.timeout(60)
 def test_skiing_table_is_parsed_from_the_scripts_output():
     out = ("\nALE Skiing, 2 seeds\n\n| workers | rollout | jitted rollout (agent steps/s) "
            "| Python loop | callback overhead | speed-up | policy loop: Python loop + jitted "
