@@ -30,7 +30,15 @@ class Conv2x2(nn.Module):
     reshaped to (4 C, out). Same parameters (`kernel` (2, 2, C, out), `bias`), the same
     initialisation and the same result as `nn.Conv(out, (2, 2), padding="VALID")`; on the
     CPU, XLA's convolutions for these small kernels (the backward pass above all) ran at a
-    small fraction of its matrix-product speed."""
+    small fraction of its matrix-product speed.
+
+    The product is taken on the patches flattened to 2-D, (N H W, 4 C) @ (4 C, out): with
+    the 4-D patches as the operand, the kernel's gradient contracts over three axes at once,
+    which XLA:CPU ran 2-4x slower than the same sums as one 2-D product (the authors' CNN's
+    first layer: 12.8 ms vs 3.4 ms a 256-sample minibatch). Autodiff's input gradient (a
+    product, then the four shifted views' gradients added back) beat a hand-written "full"
+    convolution of the padded gradient (3.95 ms vs 6.84 ms for the last layer), so it is
+    left to autodiff."""
 
     features: int
 
@@ -43,7 +51,8 @@ class Conv2x2(nn.Module):
             [x[..., :-1, :-1, :], x[..., :-1, 1:, :], x[..., 1:, :-1, :], x[..., 1:, 1:, :]],
             axis=-1,
         )
-        return patches @ kernel.reshape(4 * c, self.features) + bias
+        out = patches.reshape(-1, 4 * c) @ kernel.reshape(4 * c, self.features)
+        return out.reshape((*patches.shape[:-1], self.features)) + bias
 
 
 def max_pool_2x2(x: jax.Array) -> jax.Array:

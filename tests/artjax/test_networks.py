@@ -72,6 +72,38 @@ def test_conv2x2_equals_flax_conv():
                  g_flax)
 
 
+def test_conv2x2_gradients_equal_flax_conv_gradients():
+    """Conv2x2's gradients (its product on 2-D flattened patches) are nn.Conv's for the
+    input, kernel and bias: a random cotangent, a non-square input, jitted and vmapped."""
+    import flax.linen as nn
+
+    from artjax.networks import Conv2x2
+
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(3), 3)
+    x = jax.random.normal(k1, (2, 3, 9, 7, 5))
+    conv = nn.Conv(6, (2, 2), padding="VALID")
+    params = conv.init(k2, x[0])
+    params = jax.tree.map(lambda p: p + 0.1, params)  # a non-zero bias too
+    cot = jax.random.normal(k3, (2, 3, 8, 6, 6))
+
+    def loss(module, p, x):
+        return jnp.sum(module.apply(p, x) * cot[0])
+
+    for module in (Conv2x2(6), conv):
+        assert module.apply(params, x[0]).shape == cot[0].shape
+    ours = jax.jit(jax.grad(lambda p, x: loss(Conv2x2(6), p, x), argnums=(0, 1)))(params, x[0])
+    ref = jax.grad(lambda p, x: loss(conv, p, x), argnums=(0, 1))(params, x[0])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), ours, ref)
+    # Under vmap (seeds): each member's gradients as alone.
+    batched = jax.vmap(jax.grad(lambda p, x, c: jnp.sum(Conv2x2(6).apply(p, x) * c),
+                                argnums=(0, 1)), in_axes=(None, 0, 0))(params, x, cot)
+    for i in range(2):
+        alone = jax.grad(lambda p, x, i=i: jnp.sum(conv.apply(p, x) * cot[i]), argnums=(0, 1))(
+            params, x[i])
+        jax.tree.map(lambda a, b, i=i: np.testing.assert_allclose(a[i], b, rtol=1e-4,
+                                                                  atol=1e-4), batched, alone)
+
+
 def test_max_pool_2x2_equals_flax_max_pool():
     import flax.linen as nn
 
