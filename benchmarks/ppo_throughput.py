@@ -104,8 +104,10 @@ def one_torch(network: str, updates: int) -> dict:
 def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     """The seeds split over `processes` JAX processes run at once, each pinned to a core
     of its own before JAX starts (XLA sizes its thread pool from the affinity mask, so
-    each runs single-threaded): `one_jax` rows summed. On this 2-core machine one pinned
-    process ran these programs 1.2-1.3x faster than XLA's two threads did one process.
+    each runs single-threaded), their `one_jax` rows combined. On this 2-core machine one
+    pinned process ran a 1-seed `objects` update 1.3x faster than XLA's two threads did
+    (81.6 vs 106 ms); whether that makes two pinned processes beat host devices in one
+    process is what this row measures.
     Steps/s is the job's: all seeds' steps per update over the slowest process's update
     time (a process with fewer seeds finishes earlier and then idles its core; the sum of
     the processes' rates would overstate an uneven split). First update and peak RSS:
