@@ -248,8 +248,7 @@ def main(argv=None) -> list[dict]:
     for r in rows:  # the cores the process could use (the peers use one of them)
         r["cores"] = cores
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine(), "cores": cores, "rows": rows},
-                                        indent=1))
+        args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
     return rows
 
 

@@ -129,14 +129,11 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
         if proc.returncode:
             raise RuntimeError(f"a pinned process exited {proc.returncode}")
         rows.append(json.loads(out.strip().splitlines()[-1]))
-
-    def median(xs):
-        return sorted(xs)[len(xs) // 2]  # as `one_jax` takes it
-
     batch = rows[0]["batch_size"]
+    slowest = max(r["seeds"] * batch / r["steps_per_s"] for r in rows)  # its update's time
     return {**rows[0], "impl": f"jax, {len(rows)} pinned processes", "seeds": seeds,
             "devices": 1, "processes": len(rows), "shares": [r["seeds"] for r in rows],
-            "steps_per_s": seeds * batch / max(median(r["update_s"]) for r in rows),
+            "steps_per_s": seeds * batch / slowest,
             "steps_per_s_summed": sum(r["steps_per_s"] for r in rows),
             "first_update_s": max(r["first_update_s"] for r in rows),
             "update_s": [r["update_s"] for r in rows],

@@ -131,7 +131,9 @@ def replay(pool, actions, done, slots, seq0, first_reset, policy=None, ram0=None
     frames = np.repeat(actions[..., None], FRAMESKIP, axis=-1).astype(np.int8)
     reset = first_reset
     ram = ram0
-    keys = jax.random.split(jax.random.key(7), t_steps) if policy is not None else None
+    # One key per step, split apart before the clock (indexing a key array inside the loop
+    # would add a JAX dispatch a step that the design being timed does not need).
+    keys = list(jax.random.split(jax.random.key(7), t_steps)) if policy is not None else None
     start = time.perf_counter()
     for t in range(t_steps):
         if policy is not None:
@@ -173,6 +175,8 @@ class Setup:
             self.play(self.keys(1), self.obs, self.state, self.weights)
         )  # compile
         self.compile_s = time.perf_counter() - t0
+        np.asarray(self.host_policy(jax.random.key(0),  # compiled once, before any clock
+                                    np.asarray(self.state.ram).reshape(-1, 128)))
         self.rows: list[dict] = []
 
     def keys(self, i):
@@ -201,7 +205,6 @@ class Setup:
         if not np.array_equal(ram[going], final_ram[going]):
             raise AssertionError("the Python replay diverged from the jitted rollout")
         slots, seq = pool.set_states(blobs)
-        np.asarray(self.host_policy(jax.random.key(0), ram0))  # compiled before the clock
         policy_s, ram = replay(pool, actions, done, slots, seq, first_reset,
                                self.host_policy, ram0)
         if not np.array_equal(ram[going], final_ram[going]):

@@ -131,9 +131,10 @@ class Suite:
             runs = [("pinned", ["--pin-core"]), ("all cores", ["--devices", "2"])]
         rows, commands, wall, rss, data = [], [], 0.0, 0.0, {}
         for name, extra in runs:
-            out = self.tmp / f"env_{name.replace(' ', '_')}.json"
+            slug = f"env_{name.replace(' ', '_')}"
+            out = self.tmp / f"{slug}.json"
             w, r, _ = self.script("env_throughput.py", *common, *extra, "--repeats", a.repeats,
-                                  "--json", out, log=f"env_{name.replace(' ', '_')}.log")
+                                  "--json", out, log=f"{slug}.log")
             data = json.loads(out.read_text())
             rows += data["rows"]
             wall, rss = wall + w, max(rss, r)
