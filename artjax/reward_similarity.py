@@ -209,8 +209,10 @@ def pearson_distance(x: jax.Array, y: jax.Array) -> float:
     nx, ny = np.linalg.norm(x), np.linalg.norm(y)
     if nx == 0 or ny == 0:
         return 0.0 if nx == ny else float(np.sqrt(0.5))
-    rho = float(np.clip(np.dot(x, y) / (nx * ny), -1.0, 1.0))
-    return float(np.sqrt((1.0 - rho) / 2.0))
+    # sqrt((1 - rho) / 2) is half the distance between the unit vectors; computed that way
+    # it has no cancellation near rho = 1 (where 1 - rho would leave only rounding noise,
+    # whose square root reads ~1e-8 for equivalent rewards).
+    return float(np.clip(np.linalg.norm(x / nx - y / ny) / 2.0, 0.0, 1.0))
 
 
 def epic(reward_a: RewardFn, reward_b: RewardFn, obs, action, next_obs, sample_obs,

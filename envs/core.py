@@ -85,6 +85,16 @@ class Environment:
         """Legal actions of `state` as a bool vector (all True where the env has no mask)."""
         return jnp.ones((self.num_actions,), dtype=bool)
 
+    def observe(self, state, params=None) -> jax.Array:
+        """The observation of `state`. Optional: an env that can compute it from the state
+        alone defines it (and its `reset_env` returns `observe(state, params)`); `step` then
+        encodes the returned observation once from the state it keeps, instead of choosing
+        between two encoded observations (6% of a USAR step here, measured)."""
+        raise NotImplementedError(f"{self.name} has no observe(state)")
+
+    def _observes_state(self) -> bool:
+        return type(self).observe is not Environment.observe
+
     def retask(self, state, params):
         """`state` as the task of `params` would have it: the identity, except where an env
         copies part of its task into the state at reset (navigation's goal), so that two
@@ -143,7 +153,10 @@ class Environment:
         obs_new, state_new = self.reset_env(key_reset, params)
         done = jnp.logical_or(terminated, truncated)
         state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_new, state_end)
-        obs = jnp.where(done, obs_new, obs_end)
+        if self._observes_state():  # reset_env's own encoding is then dead code
+            obs = self.observe(state, params)
+        else:
+            obs = jnp.where(done, obs_new, obs_end)
         for k in (*EPISODE_KEYS, *self.stat_names):
             info[k] = jnp.where(done, info[k], jnp.zeros_like(info[k]))
         info["action_mask"] = self.action_mask(state, params)

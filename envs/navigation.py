@@ -108,7 +108,7 @@ class Navigation(Environment):
         front = fg.front_cell(state.agent_pos, state.agent_dir)
         return fg.minigrid_mask(self._walls[front[0], front[1]], jnp.bool_(False))
 
-    def observe(self, state) -> jax.Array:
+    def observe(self, state, params=None) -> jax.Array:
         return fg.encode(
             self._base,
             state.goal_pos[None],

@@ -4,6 +4,10 @@ A reset runs inside every auto-resetting step, under `vmap`, so its cost is paid
 step of each env. `jax.random.categorical`/`permutation` each hash several keys; one
 `jax.random.bits` draw turned into indices by modular arithmetic was about 10x cheaper here
 (see benchmarks/RESULTS.md). The modulo bias is below 1e-9 for the small ranges used.
+
+A draw's cost grows with its words (threefry makes two per call: 22 words took 180 ns per
+env here, 4 words 45 ns), so several small choices share a word as the digits of one
+mixed-radix number (`packed_ints`); the joint bias stays below `MAX_PACKED / 2**32`, 1e-6.
 """
 
 from __future__ import annotations
@@ -15,6 +19,45 @@ import jax.numpy as jnp
 def draw_bits(key: jax.Array, n: int) -> jax.Array:
     """n independent uniform uint32 words."""
     return jax.random.bits(key, (n,), dtype=jnp.uint32)
+
+
+# Largest product of ranges packed into one word: relative bias below 4096 / 2**32 < 1e-6.
+MAX_PACKED = 2**12
+
+
+def pack_plan(sizes) -> tuple[tuple[int, ...], ...]:
+    """`sizes` (static ints) grouped in order into words whose ranges multiply to at most
+    `MAX_PACKED`; a range larger than that gets a word of its own."""
+    groups, group, product = [], [], 1
+    for n in sizes:
+        n = int(n)
+        if n < 1:
+            raise ValueError(f"a range size must be positive, got {n}")
+        if group and product * n > MAX_PACKED:
+            groups.append(tuple(group))
+            group, product = [], 1
+        group.append(n)
+        product *= n
+    if group:
+        groups.append(tuple(group))
+    return tuple(groups)
+
+
+def packed_ints(bits: jax.Array, sizes) -> list[jax.Array]:
+    """Independent uniform integers in [0, n) (int32) for each static n of `sizes`, from
+    `len(pack_plan(sizes))` uint32 words: each word's value modulo the product of its
+    group's ranges, read as a mixed-radix number (the digits are jointly uniform up to that
+    modulo bias)."""
+    plan = pack_plan(sizes)
+    if bits.shape[0] != len(plan):
+        raise ValueError(f"{len(plan)} words pack {tuple(sizes)}, got {bits.shape[0]}")
+    out = []
+    for word, group in zip(bits, plan, strict=True):
+        for n in group:
+            n = jnp.uint32(n)
+            out.append((word % n).astype(jnp.int32))
+            word = word // n
+    return out
 
 
 def below(bits: jax.Array, n) -> jax.Array:

@@ -102,24 +102,32 @@ class USAR(Environment):
     # --- reset -------------------------------------------------------------------------
     def reset_env(self, key, params):
         nb, ncell, r = self.layout.num_blocks, self.layout.room_size**2, self.num_rubble
-        # One bulk draw: agent block, cell, direction; victim block, cell; rubble cells;
-        # then one word per block to pick the rubble blocks.
-        bits = sampling.draw_bits(key, 5 + r + nb)
-        agent_pos = self._block_cells[sampling.below(bits[0], nb), sampling.below(bits[1], ncell)]
-        agent_dir = sampling.below(bits[2], 4)
+        # One bulk draw of as few words as the choices need (`sampling.packed_ints`): the
+        # agent's block, cell and direction, the victim's block (and, with one rubble, its
+        # block) share words; then a word per cell choice among the allowed cells; with
+        # several rubble, one word per block to pick their distinct blocks.
+        sizes = (nb, ncell, 4, nb) + ((nb,) if r == 1 else ())
+        n_packed = len(sampling.pack_plan(sizes))
+        bits = sampling.draw_bits(key, n_packed + 1 + r + (nb if r > 1 else 0))
+        a_block, a_cell, agent_dir, v_block, *r_block = sampling.packed_ints(
+            bits[:n_packed], sizes)
+        v_bits, r_bits = bits[n_packed], bits[n_packed + 1 : n_packed + 1 + r]
+        agent_pos = self._block_cells[a_block, a_cell]
 
         def not_agent(cells):  # (..., n, 2) -> (..., n) bool
             return ~jnp.all(cells == agent_pos, axis=-1)
 
         # Rubble: distinct blocks, a uniform allowed cell in each (not on the agent).
-        r_blocks = sampling.distinct_subset(bits[5 + r :], r)
+        if r == 1:
+            r_blocks = jnp.stack(r_block)
+        else:
+            r_blocks = sampling.distinct_subset(bits[n_packed + 1 + r :], r)
         r_cells = self._block_cells[r_blocks]  # (R, n, 2)
         r_ok = self._object_ok[r_blocks] & not_agent(r_cells)
-        r_idx = sampling.choose_valid(bits[5 : 5 + r], r_ok)
+        r_idx = sampling.choose_valid(r_bits, r_ok)
         rubble_pos = jnp.take_along_axis(r_cells, r_idx[:, None, None], axis=1)[:, 0]
 
         # Victim: any block, independently; not on the agent or on rubble.
-        v_block = sampling.below(bits[3], nb)
         v_cells = self._block_cells[v_block]  # (n, 2)
         on_rubble = jnp.any(jnp.all(v_cells[:, None] == rubble_pos[None], axis=-1), axis=-1)
         v_ok = self._object_ok[v_block] & not_agent(v_cells) & ~on_rubble
@@ -128,7 +136,7 @@ class USAR(Environment):
             agent_dir=agent_dir,
             rubble_pos=rubble_pos.astype(jnp.int32),
             rubble_present=jnp.ones((r,), dtype=bool),
-            victim_pos=v_cells[sampling.choose_valid(bits[4], v_ok)],
+            victim_pos=v_cells[sampling.choose_valid(v_bits, v_ok)],
             time=jnp.int32(0),
             episode_return=jnp.float32(0.0),
         )
@@ -174,7 +182,7 @@ class USAR(Environment):
         return fg.minigrid_mask(self._walls[front[0], front[1]], jnp.any(ahead))
 
     # --- observation -------------------------------------------------------------------
-    def observe(self, state) -> jax.Array:
+    def observe(self, state, params=None) -> jax.Array:
         """The MiniGrid full-grid encoding (W, H, 3) uint8 of a state."""
         rubble_codes = jnp.where(
             state.rubble_present[:, None],

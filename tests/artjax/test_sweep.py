@@ -56,10 +56,11 @@ def test_sweep_members_equal_their_single_task_runs(tmp_path):
         for x, y in zip(jax.tree.leaves(alone.params), jax.tree.leaves(
                 jax.tree.map(lambda p, i=i: p[2 * i:2 * i + 2], state.params)), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
-    # The tasks really differ: rubble pays 8x more in the first, so the returns differ.
-    r0 = [r["return_mean"] for r in swept if r["task"] == TASKS[0] and r["return_mean"]]
-    r1 = [r["return_mean"] for r in swept if r["task"] == TASKS[1] and r["return_mean"]]
-    assert r0 != r1
+    # The tasks really differ: rubble pays 8x more in the first, so the value targets do
+    # (the returns need completed episodes, which so short a run may not have).
+    v0 = [r["vf_loss"] for r in swept if r["task"] == TASKS[0]]
+    v1 = [r["vf_loss"] for r in swept if r["task"] == TASKS[1]]
+    assert v0 != v1
 
     result = evaluate.evaluate_run(tmp_path / "no_advice", episodes=16)
     assert set(result["per_task"]) == set(TASKS)

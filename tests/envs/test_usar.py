@@ -256,3 +256,21 @@ def test_render():
     assert (agent_tile == [230, 30, 30]).all(-1).sum() > 10
     rx, ry = np.asarray(st.rubble_pos[0])
     assert (img[ry * 12 + 6, rx * 12 + 6] == [200, 40, 40]).all()
+
+
+def test_reset_choices_are_uniform_and_independent():
+    """Agent block, agent direction and victim block (drawn from packed words) jointly
+    uniform; the rubble's block uniform: chi-square over 64,000 resets."""
+    n = 64_000
+    keys = jax.random.split(jax.random.key(5), n)
+    _, st = jax.jit(jax.vmap(ENV.reset, in_axes=(0, None)))(keys, TARGET)
+    a_block, v_block = _block_of(np.asarray(st.agent_pos)), _block_of(np.asarray(st.victim_pos))
+    r_block = _block_of(np.asarray(st.rubble_pos[:, 0]))
+    joint = np.zeros((16, 4, 16))
+    np.add.at(joint, (a_block, np.asarray(st.agent_dir), v_block), 1)
+    expected = n / joint.size
+    chi2, dof = ((joint - expected) ** 2 / expected).sum(), joint.size - 1
+    assert chi2 < dof + 6 * np.sqrt(2 * dof), chi2
+    counts = np.bincount(r_block, minlength=16)
+    chi2 = ((counts - n / 16) ** 2 / (n / 16)).sum()
+    assert chi2 < 15 + 6 * np.sqrt(30), chi2
