@@ -47,6 +47,12 @@ class Environment:
     stat_names: tuple[str, ...] = ()
     default_task: str = "target"
     has_action_mask: bool = False
+    # True where `step` should encode the observation of the state it returns (`observe`)
+    # instead of selecting between the ended step's and the reset's encodings (the reset's
+    # own encoding is then dead code). Measured env by env on one core, 1024 envs: cheaper
+    # where the encoding is a few writes into a grid (USAR 0.92x, navigation 0.79x the
+    # select's time), dearer for Pacman's feature search (1.6x), so it is opt-in.
+    observe_returned_state: bool = False
 
     # --- tasks -------------------------------------------------------------------------
     def _tasks(self) -> Mapping[str, Any]:
@@ -86,14 +92,9 @@ class Environment:
         return jnp.ones((self.num_actions,), dtype=bool)
 
     def observe(self, state, params=None) -> jax.Array:
-        """The observation of `state`. Optional: an env that can compute it from the state
-        alone defines it (and its `reset_env` returns `observe(state, params)`); `step` then
-        encodes the returned observation once from the state it keeps, instead of choosing
-        between two encoded observations (6% of a USAR step here, measured)."""
+        """The observation of `state`, where an env can compute it from the state alone (its
+        `reset_env` then returns `observe(state, params)`)."""
         raise NotImplementedError(f"{self.name} has no observe(state)")
-
-    def _observes_state(self) -> bool:
-        return type(self).observe is not Environment.observe
 
     def retask(self, state, params):
         """`state` as the task of `params` would have it: the identity, except where an env
@@ -153,7 +154,7 @@ class Environment:
         obs_new, state_new = self.reset_env(key_reset, params)
         done = jnp.logical_or(terminated, truncated)
         state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_new, state_end)
-        if self._observes_state():  # reset_env's own encoding is then dead code
+        if self.observe_returned_state:
             obs = self.observe(state, params)
         else:
             obs = jnp.where(done, obs_new, obs_end)

@@ -42,6 +42,7 @@ class Navigation(Environment):
     event_names = ("goal_reached",)
     stat_names = ("goal_reached",)
     has_action_mask = True
+    observe_returned_state = True  # see Environment
     num_actions = fg.NUM_ACTIONS
 
     def __init__(self, room_size: int = 10, name: str = "navigation"):

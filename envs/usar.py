@@ -65,6 +65,7 @@ class USAR(Environment):
     event_names = ("rubble_removed", "victim_reached")
     stat_names = ("rubble_removed", "victim_found")
     has_action_mask = True
+    observe_returned_state = True  # see Environment
     num_actions = fg.NUM_ACTIONS
 
     def __init__(

@@ -1,5 +1,6 @@
-"""envs.core.Environment.step: the observe-after-select path equals choosing between the
-two encoded observations, for every pure JAX env that defines `observe`."""
+"""envs.core.Environment.step: its two ways to the returned observation (encoding the
+returned state, or selecting between the ended step's and the reset's encodings) agree, for
+every pure JAX env, whichever of them the env uses by default."""
 
 import copy
 
@@ -11,21 +12,19 @@ import envs
 from tests.envs.rollouts import random_legal_rollout
 
 
-def _select_obs(env):
-    """A copy of `env` whose `step` takes the select path (the hook hidden from it)."""
-    cls = type(f"Select{type(env).__name__}", (type(env),), {"_observes_state": lambda self: False})
+def _flipped(env):
+    """A copy of `env` whose `step` takes the other way to its observation."""
     other = copy.copy(env)
-    other.__class__ = cls
+    other.observe_returned_state = not env.observe_returned_state
     return other
 
 
 @pytest.mark.parametrize("name", ["usar", "usar10", "navigation", "pacman"])
-def test_step_observes_the_state_it_returns(name):
+def test_both_ways_to_the_returned_observation_agree(name):
     env = envs.make(name)
-    assert env._observes_state()
     params = env.default_params
     a = random_legal_rollout(env, params, jax.random.key(0), num_envs=16, num_steps=120)
-    b = random_legal_rollout(_select_obs(env), params, jax.random.key(0), num_envs=16,
+    b = random_legal_rollout(_flipped(env), params, jax.random.key(0), num_envs=16,
                              num_steps=120)
     assert a["episode_done"].any()  # resets happened inside the compared steps
     for k in ("next_obs", "final_obs", "reward", "action_mask"):
