@@ -54,9 +54,8 @@ def packed_ints(bits: jax.Array, sizes) -> list[jax.Array]:
     out = []
     for word, group in zip(bits, plan, strict=True):
         for n in group:
-            n = jnp.uint32(n)
-            out.append((word % n).astype(jnp.int32))
-            word = word // n
+            out.append(below(word, n))
+            word = word // jnp.uint32(n)
     return out
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs import sampling
+from tests.envs.stats import assert_uniform
 
 
 def test_pack_plan_groups_ranges_under_the_limit():
@@ -28,10 +29,7 @@ def test_packed_ints_are_jointly_uniform():
         assert ints[:, i].min() == 0 and ints[:, i].max() == size - 1
     joint = np.zeros(sizes)
     np.add.at(joint, tuple(ints.T), 1)
-    expected = n / joint.size
-    chi2 = ((joint - expected) ** 2 / expected).sum()
-    dof = joint.size - 1  # 575: mean 575, sd 34
-    assert chi2 < dof + 6 * np.sqrt(2 * dof), chi2
+    assert_uniform(joint)  # 576 cells
 
 
 def test_packed_ints_need_the_planned_words():

@@ -10,6 +10,7 @@ import envs
 from envs import facing_grid as fg
 from envs.room_layout import WALL
 from tests.envs.rollouts import random_legal_rollout
+from tests.envs.stats import assert_uniform
 
 ENV = envs.make("usar")
 TARGET = ENV.task("target")
@@ -268,9 +269,5 @@ def test_reset_choices_are_uniform_and_independent():
     r_block = _block_of(np.asarray(st.rubble_pos[:, 0]))
     joint = np.zeros((16, 4, 16))
     np.add.at(joint, (a_block, np.asarray(st.agent_dir), v_block), 1)
-    expected = n / joint.size
-    chi2, dof = ((joint - expected) ** 2 / expected).sum(), joint.size - 1
-    assert chi2 < dof + 6 * np.sqrt(2 * dof), chi2
-    counts = np.bincount(r_block, minlength=16)
-    chi2 = ((counts - n / 16) ** 2 / (n / 16)).sum()
-    assert chi2 < 15 + 6 * np.sqrt(30), chi2
+    assert_uniform(joint)
+    assert_uniform(np.bincount(r_block, minlength=16))
