@@ -1,7 +1,21 @@
-"""Shared test set-up: JAX on the CPU and a persistent compilation cache for the session.
+"""Shared test set-up: JAX on the CPU, a persistent compilation cache for the session,
+and LLVM's optimisation level 1 for XLA:CPU.
 
 Many tests build the same tiny trainer afresh (new closures, so new jit caches); the
 persistent cache recognises the identical programs and skips their recompilation.
+
+On a clean machine (CI: a fresh clone, an empty cache) most of the suite's time is XLA
+compiling programs that then run for milliseconds. `--xla_backend_optimization_level=1`
+(the default is 2 or more) leaves every HLO pass as it is, so the tests check the same
+programs, and lowers only how hard LLVM optimises the machine code. Measured on the AMD
+EPYC CI-sized machine, cold: a tiny PPO chunk compiles in 4.3 s instead of 6.3-8.0 s; 8
+trainer, ART and authors'-teacher tests take 116 s instead of 137 s. (Level 0 compiles
+faster still, but its code runs far slower where a test does real work: the authors' CNN
+teacher over 64 USAR episodes took 437 s instead of 30 s.)
+Child processes that the tests start inherit the flag (`tests.artjax.helpers.child_env`),
+so parent and child compile alike. Set XLA_FLAGS with your own level to override it.
+The cache lives in the temp dir between runs: a second run on one machine is warm, so time
+the suite with ARTJAX_TEST_COMPILE_CACHE set to an empty dir to see what CI pays.
 """
 
 import os
@@ -9,11 +23,32 @@ import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=1").strip()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = os.environ.get("ARTJAX_TEST_COMPILE_CACHE") or os.path.join(
     tempfile.gettempdir(), "artjax-test-jax-cache"
 )
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# The processes the tests start (the CLI, scripts) use the same cache, not the user's
+# (`artjax` defaults to ~/.cache/artjax/jax), so a warm user cache cannot hide compile time.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # every program
+
+
+@pytest.fixture
+def sigint_raises():
+    """SIGINT raises KeyboardInterrupt during the test, as at a terminal.
+
+    Why: a shell without job control starts a background job (`pytest ... &`) with SIGINT
+    ignored, and the runner rightly leaves an ignored SIGINT alone; the Ctrl-C tests would
+    then wait for an interrupt that never comes."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)

@@ -1,6 +1,7 @@
 """Tiny configs for trainer tests."""
 
 from dataclasses import replace
+from pathlib import Path
 
 from artjax import config as C
 from artjax import runner
@@ -28,3 +29,18 @@ def crash_after(monkeypatch, chunks, exc):
             raise exc
 
     monkeypatch.setattr(runner.Progress, "show", show)
+
+
+def child_env(host_devices: int | None = None) -> dict:
+    """The environment for a process a test starts: this one's, with the repository on
+    PYTHONPATH and XLA's flags kept (the tests' optimisation level, tests/conftest.py, so
+    that parent and child compile alike), `host_devices` CPU devices if given."""
+    import os
+
+    from artjax import parallel
+
+    root = Path(__file__).resolve().parents[2]
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(parallel.FLAG)]
+    if host_devices:
+        flags.append(f"{parallel.FLAG}={host_devices}")
+    return {**os.environ, "PYTHONPATH": str(root), "XLA_FLAGS": " ".join(flags)}

@@ -3,7 +3,6 @@ seeds: the merged metrics equal a single process's run of all seeds, and the run
 (evaluation) as one."""
 
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import pytest
 
 from artjax import config as C
 from artjax import parallel, runner
-from tests.artjax.helpers import tiny_config
+from tests.artjax.helpers import child_env, tiny_config
 
 pytestmark = pytest.mark.timeout(600)
 ROOT = Path(__file__).resolve().parents[2]
@@ -38,8 +37,7 @@ def test_two_processes_give_the_single_process_run(tmp_path):
     cfg = tiny_config(tmp_path / "multi", seeds=3)
     C.save(cfg, tmp_path / "tiny.json")
     port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("XLA_FLAGS", None)
+    env = child_env()
     procs = [subprocess.Popen(
         [sys.executable, "-m", "artjax", "train", "--config", str(tmp_path / "tiny.json"),
          "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],

@@ -4,7 +4,6 @@ JAX fixes its device count when its backend starts, so the sharded runs happen i
 subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=2."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 from artjax import parallel
+from tests.artjax.helpers import child_env
 
 pytestmark = pytest.mark.timeout(600)
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,7 +50,7 @@ print(json.dumps(out))
 
 
 def test_sharded_seeds_equal_the_single_device_run():
-    env = {**os.environ, "XLA_FLAGS": f"{parallel.FLAG}=2", "PYTHONPATH": str(ROOT)}
+    env = child_env(host_devices=2)
     res = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
                          env=env, cwd=ROOT, timeout=540)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -93,8 +93,7 @@ def test_train_on_two_devices_writes_the_single_device_metrics(tmp_path):
     common = ["train", "--env", "navigation", "--seeds", "3", "--total-steps", "2048",
               "--chunk-updates", "2", "--ppo.num-envs", "8", "--ppo.rollout-length", "32",
               "--ppo.minibatch-size", "64"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("XLA_FLAGS", None)
+    env = child_env()
     for devices in (1, 2):
         res = subprocess.run([sys.executable, "-m", "artjax", *common, "--devices",
                               str(devices), "--out", str(tmp_path / f"d{devices}")],
@@ -150,7 +149,7 @@ def test_runs_are_bit_exact_whatever_the_devices(tmp_path):
     """The "map" member loop (one member after another) makes a member's result
     independent of how many share its device: 3 seeds on 1 device, on 2
     devices (padded to 4), and seed 2 trained alone give the same parameters, to the bit."""
-    env = {**os.environ, "XLA_FLAGS": f"{parallel.FLAG}=2", "PYTHONPATH": str(ROOT)}
+    env = child_env(host_devices=2)
     res = subprocess.run([sys.executable, "-c", RUNNER_SCRIPT, str(tmp_path)],
                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=540)
     assert res.returncode == 0, res.stderr[-3000:]

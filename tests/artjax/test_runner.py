@@ -154,7 +154,8 @@ def test_a_non_finite_loss_keeps_the_last_good_state_however_long_ago_it_was_sav
 
 
 def test_ctrl_c_stops_after_the_chunk_and_is_ignored_where_sigint_is(tmp_path, monkeypatch,
-                                                                     uninterrupted):
+                                                                     uninterrupted,
+                                                                     sigint_raises):
     # A real SIGINT (not a raised KeyboardInterrupt) in the middle of a run: the run stops
     # after that chunk with its checkpoint. A background job (SIGINT ignored) runs on.
     import os

@@ -179,7 +179,8 @@ def test_training_through_the_pipelined_rollout_is_deterministic(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch, uninterrupted):
+def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch, uninterrupted,
+                                                          sigint_raises):
     # A Ctrl-C in the middle of a chunk (here from inside the emulators' callback, during
     # the first chunk) used to throw the chunk away, or surface as a JaxRuntimeError where
     # the callback runs on the main thread; the runner now stops when the chunk ends and

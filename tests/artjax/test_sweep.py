@@ -159,14 +159,14 @@ print(json.dumps(rows))
 
 
 def test_sweep_members_sharded_over_two_devices_equal_one_device(tmp_path):
-    import os
     import subprocess
     import sys
     from pathlib import Path
 
+    from tests.artjax.helpers import child_env
+
     root = Path(__file__).resolve().parents[2]
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "PYTHONPATH": str(root)}
+    env = child_env(host_devices=2)
     res = subprocess.run([sys.executable, "-c", SHARDED, str(tmp_path)], capture_output=True,
                          text=True, env=env, cwd=root, timeout=500)
     assert res.returncode == 0, res.stderr[-3000:]
