@@ -1,10 +1,11 @@
-"""Tiny configs for trainer tests."""
+"""Tiny configs for trainer tests, and the environment for the processes they start."""
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
 from artjax import config as C
-from artjax import runner
+from artjax import parallel, runner
 
 
 def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
@@ -35,10 +36,6 @@ def child_env(host_devices: int | None = None) -> dict:
     """The environment for a process a test starts: this one's, with the repository on
     PYTHONPATH and XLA's flags kept (the tests' optimisation level, tests/conftest.py, so
     that parent and child compile alike), `host_devices` CPU devices if given."""
-    import os
-
-    from artjax import parallel
-
     root = Path(__file__).resolve().parents[2]
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(parallel.FLAG)]
     if host_devices:
