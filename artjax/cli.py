@@ -245,7 +245,7 @@ def _plan(only: list[str], scale: dict, out: Path):
             members = base.seeds * (len(rubble_sweep.TASKS) if part == "fig6" else 1)
             for m in methods:
                 run_dir = compare.run_dir_of(out / env, m)
-                job.add(run_dir, f"{part} {env}/{m}", env, members * base.total_steps,
+                job.add(run_dir, f"{part} {env}/{m}", env, members * base.run_steps,
                         teachers.is_complete(run_dir))
     return job
 

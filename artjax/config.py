@@ -261,6 +261,12 @@ class RunConfig:
     def num_chunks(self) -> int:
         return -(-self.num_updates // self.chunk_updates)
 
+    @property
+    def run_steps(self) -> int:
+        """Env steps each member really takes: `total_steps` down to whole updates, then up
+        to whole chunks (e.g. 300,000 at batch 512 in chunks of 5 updates: 299,520)."""
+        return self.num_chunks * self.chunk_updates * self.ppo.batch_size
+
 
 # --- presets (SPEC.md "PPO (code)") ----------------------------------------------------------
 def preset(env: str) -> RunConfig:

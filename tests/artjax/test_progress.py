@@ -5,7 +5,7 @@ import pytest
 
 from artjax import progress
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(300)
 
 
 def test_eta_uses_each_envs_speed_and_counts_shared_runs_once(tmp_path):
@@ -23,3 +23,37 @@ def test_eta_uses_each_envs_speed_and_counts_shared_runs_once(tmp_path):
     assert job.eta() == "~2 min"  # 50 s of USAR + 100 s of Skiing
     assert job.update(tmp_path / "elsewhere", 10, 1.0) == ""  # a teacher on the way
     assert progress.format_seconds(2 * 3600) == "~2.0 h"
+
+
+def test_a_run_of_uneven_total_steps_counts_as_done_at_its_end(tmp_path, capsys):
+    """A run's steps are its updates rounded to whole chunks (1,100 steps at batch 128 in
+    chunks of 2: 1,024), and the job plans with those, so a finished run counts as done."""
+    from artjax import runner
+    from tests.artjax.helpers import tiny_config
+
+    cfg = tiny_config(tmp_path / "run", total_steps=1_100)
+    assert cfg.run_steps == 1_024
+    job = progress.Job()
+    job.add(tmp_path / "run", "test navigation/no_advice", "navigation",
+            cfg.seeds * cfg.run_steps, finished=False)
+    progress.start(job)
+    try:
+        runner.run(cfg, progress=True)
+    finally:
+        progress.start(None)
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "1,024/1,024 steps/seed" in last and "1/1 runs done" in last, last
+
+
+def test_reproduce_plans_each_run_at_the_steps_it_takes(tmp_path):
+    from artjax import cli
+
+    scale = cli.SCALES["cpu"]
+    job = cli._plan(["fig11", "fig3"], scale, tmp_path)
+    uneven = 0
+    for run in job.runs.values():
+        env = run.label.split()[1].split("/")[0]
+        base = cli._scaled_base(env, scale, tmp_path / env)
+        assert run.member_steps == base.seeds * base.run_steps
+        uneven += base.run_steps != base.total_steps
+    assert uneven  # the case that the plan used to get wrong
