@@ -61,13 +61,24 @@ def shard(tree, devices: int):
     return jax.device_put(tree, seed_sharding(devices))
 
 
-def jit_over_seeds(fn, devices: int):
+def replicated_sharding(devices: int) -> NamedSharding:
+    """A whole copy on each of the first `devices` devices (what every seed shares)."""
+    mesh = Mesh(np.array(check_devices(devices)), ("seed",))
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def jit_over_seeds(fn, devices: int, split: tuple[bool, ...] | None = None):
     """`jax.jit(fn)` whose inputs and outputs (seed-stacked pytrees) are split over
-    `devices` devices along their leading axis (plain `jax.jit` for one device)."""
+    `devices` devices along their leading axis (plain `jax.jit` for one device). `split`
+    says per positional argument whether it is seed-stacked (split) or shared by every
+    seed (replicated, e.g. a task's params); None: all of them split."""
     if devices <= 1:
         return jax.jit(fn)
     sh = seed_sharding(devices)
-    return jax.jit(fn, in_shardings=sh, out_shardings=sh)
+    if split is None:
+        return jax.jit(fn, in_shardings=sh, out_shardings=sh)
+    rep = replicated_sharding(devices)
+    return jax.jit(fn, in_shardings=tuple(sh if s else rep for s in split), out_shardings=sh)
 
 
 def pad(tree, total: int):

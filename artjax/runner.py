@@ -27,8 +27,9 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -64,7 +65,7 @@ def seed_keys(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> ja
 
 def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)):
     """A sweep's env params stacked per member (padded and sliced as `seed_keys`), or None
-    for a run of one task (its params are then a constant of the compiled program)."""
+    for a run of one task (its params are then shared by the members: `over_members`)."""
     if not cfg.sweep_tasks:
         return None
     start, size = parallel.member_slice(len(cfg.members), cfg.devices, layout)
@@ -82,20 +83,40 @@ def member_loop(cfg: config_lib.RunConfig, env) -> str:
     return "vmap" if cfg.member_loop == "auto" else cfg.member_loop
 
 
+@dataclass(frozen=True)
+class MemberProgram:
+    """A jitted function of the members' keys or states with the task params bound as
+    its second argument: call it with the first, or `lower` it (e.g. to read its HLO)."""
+
+    jitted: Any
+    params: Any
+
+    def __call__(self, x):
+        return self.jitted(x, self.params)
+
+    def lower(self, x):
+        return self.jitted.lower(x, self.params)
+
+
 def over_members(fn, env_params, sweep_params, devices: int, loop: str = "vmap"):
     """`fn(x, env_params)` (x: one member's key or state) over the members, vmapped or
-    mapped (`loop`), jitted over the devices: with the task's params as a constant, or for
-    a sweep with each member's own params (`sweep_params`, stacked) as a second argument."""
+    mapped (`loop`), jitted over the devices. The params are an argument of the compiled
+    program, not a constant of it: for a sweep each member's own (`sweep_params`,
+    stacked), for a run of one task `env_params`, shared by every member. So runs that
+    differ only in their task (a source and a target teacher, the tasks of a sweep run
+    one by one) lower to one program, which the persistent compilation cache then
+    compiles once."""
     if loop not in ("vmap", "map"):
         raise ValueError(f"member loop {loop!r}: use vmap or map")
-
-    def over(f):
-        return jax.vmap(f) if loop == "vmap" else lambda *xs: jax.lax.map(lambda a: f(*a), xs)
-
-    if sweep_params is None:
-        return parallel.jit_over_seeds(over(lambda x: fn(x, env_params)), devices)
-    jitted = parallel.jit_over_seeds(over(fn), devices)
-    return lambda x: jitted(x, sweep_params)
+    if sweep_params is not None:
+        over = jax.vmap(fn) if loop == "vmap" else (
+            lambda x, p: jax.lax.map(lambda a: fn(*a), (x, p)))
+        return MemberProgram(parallel.jit_over_seeds(over, devices), sweep_params)
+    over = jax.vmap(fn, in_axes=(0, None)) if loop == "vmap" else (
+        lambda x, p: jax.lax.map(lambda a: fn(a, p), x))
+    shared = (jax.device_put(env_params, parallel.replicated_sharding(devices))
+              if devices > 1 else env_params)
+    return MemberProgram(parallel.jit_over_seeds(over, devices, split=(True, False)), shared)
 
 
 class Checkpoints:
@@ -453,7 +474,7 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     current = (state, host.capture(state) if host is not None else None)
 
     steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
-    bar = (Progress(trainer.total_updates * cfg.ppo.batch_size, run_dir=run_dir,
+    bar = (Progress(cfg.run_steps, run_dir=run_dir,
                     members=len(labels)) if progress else None)
     done_at_start = start_chunk * steps_per_chunk
     last_saved = start_chunk

@@ -184,3 +184,27 @@ def test_ctrl_c_stops_after_the_chunk_and_is_ignored_where_sigint_is(tmp_path, m
     finally:
         signal.signal(signal.SIGINT, previous)
     chex.assert_trees_all_equal(state.params, full_state.params)
+
+
+def test_runs_of_two_tasks_lower_to_one_program():
+    """The task's params are an argument of the run's programs, not a constant: a source
+    and a target run lower to the same program (so the compile cache compiles it once),
+    and the params still reach the env (the two tasks train differently)."""
+    import envs
+    from artjax.train import make_train
+
+    env = envs.make("navigation")
+    cfg = tiny_config(seeds=1)
+    trainer = make_train(env, cfg)
+    keys = runner.seed_keys(cfg)
+    tasks = [env.task("source"), env.task("target")]
+    inits = [runner.over_members(trainer.init, p, None, 1) for p in tasks]
+    assert inits[0].lower(keys).as_text() == inits[1].lower(keys).as_text()
+    chunks = [runner.over_members(trainer.run_chunk, p, None, 1) for p in tasks]
+    state = inits[0](keys)
+    assert chunks[0].lower(state).as_text() == chunks[1].lower(state).as_text()
+    # One executable, two tasks: each episode gets its own task's goal.
+    target = runner.MemberProgram(inits[0].jitted, tasks[1])(keys)
+    np.testing.assert_array_equal(state.env_state.goal_pos[0, 0], tasks[0].goal_pos)
+    np.testing.assert_array_equal(target.env_state.goal_pos[0, 0], tasks[1].goal_pos)
+    assert not np.array_equal(tasks[0].goal_pos, tasks[1].goal_pos)
