@@ -48,10 +48,13 @@ def padded_seeds(seeds: int, devices: int) -> int:
     return -(-seeds // devices) * devices
 
 
+def _seed_mesh(devices: int) -> Mesh:
+    return Mesh(np.array(check_devices(devices)), ("seed",))
+
+
 def seed_sharding(devices: int) -> NamedSharding:
     """Leading axis split over the first `devices` devices."""
-    mesh = Mesh(np.array(check_devices(devices)), ("seed",))
-    return NamedSharding(mesh, PartitionSpec("seed"))
+    return NamedSharding(_seed_mesh(devices), PartitionSpec("seed"))
 
 
 def shard(tree, devices: int):
@@ -63,8 +66,7 @@ def shard(tree, devices: int):
 
 def replicated_sharding(devices: int) -> NamedSharding:
     """A whole copy on each of the first `devices` devices (what every seed shares)."""
-    mesh = Mesh(np.array(check_devices(devices)), ("seed",))
-    return NamedSharding(mesh, PartitionSpec())
+    return NamedSharding(_seed_mesh(devices), PartitionSpec())
 
 
 def jit_over_seeds(fn, devices: int, split: tuple[bool, ...] | None = None):

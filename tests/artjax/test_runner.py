@@ -189,7 +189,7 @@ def test_ctrl_c_stops_after_the_chunk_and_is_ignored_where_sigint_is(tmp_path, m
 def test_runs_of_two_tasks_lower_to_one_program():
     """The task's params are an argument of the run's programs, not a constant: a source
     and a target run lower to the same program (so the compile cache compiles it once),
-    and the params still reach the env (the two tasks train differently)."""
+    and the params still reach the env (one executable starts each task's own episodes)."""
     import envs
     from artjax.train import make_train
 
