@@ -36,13 +36,14 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from artjax import ppo, reward_model
 from artjax.config import RunConfig
 from artjax.networks import ActorCritic
 
-NAN = jnp.float32(jnp.nan)
+NAN = np.float32(np.nan)  # numpy: no JAX work at import (`envs.xla_flags`)
 
 
 @dataclass(frozen=True)

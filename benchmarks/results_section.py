@@ -233,7 +233,8 @@ def skiing_rows(part: dict) -> list[str]:
     def speed_up(cells):
         return next((v for k, v in cells.items() if k.startswith("speed-up")), "-")
 
-    rows = [[r["workers"], r.get("rollout", "plain"), _f(r.get("rollout_sps")),
+    rows = [[r["workers"], r.get("rollout", "plain"), r.get("callback", "pure"),
+             _f(r.get("rollout_sps")),
              _f(r.get("loop_sps")),
              _f(None if r.get("overhead") is None else 100 * r["overhead"], "{:+.1f}%"),
              speed_up(r["cells"]), r["cells"].get("rollout step: host + outside (ms)", "-"),
@@ -242,14 +243,15 @@ def skiing_rows(part: dict) -> list[str]:
                 "{:+.1f}%")]
             for r in part.get("rows", [])]
     lines = [f"Command: `{part.get('command', '')}` ({part.get('header', '')}). Overhead: the "
-             "jitted PPO rollout (JAX policy, the emulators behind `pure_callback`; `plain` one "
-             "host call per step, `pipelined` two half-batches in turn, one emulating while the "
-             "policy acts on the other) against the same frames stepped from a Python loop. "
-             "Speed-ups against 1 worker's plain rollout (the loop's: 1 worker's loop). The "
-             "bare loop pays for emulation only; the policy loop is the host-driven design a "
-             "trainer would use instead (the same frames, a jitted policy called and waited "
-             "for every step), and `vs policy loop` the rollout's time against it.", ""]
-    lines += _table(["workers", "rollout", "jitted rollout (agent steps/s)",
+             "jitted PPO rollout (JAX policy, the emulators behind a host callback: `buffer` "
+             "`jax.experimental.buffer_callback`, Skiing's default, `pure` `jax.pure_callback`; "
+             "`plain` one host call per step, `pipelined` two half-batches in turn, one "
+             "emulating while the policy acts on the other) against the same frames stepped from"
+             " a Python loop. Speed-ups against 1 worker's plain rollout (the loop's: 1 worker's"
+             " loop). The bare loop pays for emulation only; the policy loop is the host-driven "
+             "design a trainer would use instead (the same frames, a jitted policy called and "
+             "waited for every step), and `vs policy loop` the rollout's time against it.", ""]
+    lines += _table(["workers", "rollout", "callback", "jitted rollout (agent steps/s)",
                      "Python loop, same frames", "callback overhead",
                      "speed-up vs 1 worker (rollout / loop)",
                      "rollout step: host + outside (ms)", "policy loop (agent steps/s)",

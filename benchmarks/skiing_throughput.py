@@ -58,6 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from artjax import ppo  # noqa: E402
 from envs import skiing as sk  # noqa: E402
+from envs.ale_pool import CALLBACKS  # noqa: E402
 
 FRAMESKIP = 4
 
@@ -159,10 +160,11 @@ class Setup:
     """One pool of `num_workers` workers, its compiled rollout (plain or pipelined), and
     the rollout's state."""
 
-    def __init__(self, num_workers: int, pipelined: bool, inline: bool, args):
-        self.workers, self.pipelined, self.args = num_workers, pipelined, args
+    def __init__(self, num_workers: int, pipelined: bool, inline: bool, callback: str, args):
+        self.workers, self.pipelined, self.callback, self.args = (
+            num_workers, pipelined, callback, args)
         self.env = envs.make("skiing", num_workers=num_workers, pipeline=pipelined,
-                             inline=inline)
+                             inline=inline, callback=callback)
         self.inline = self.env.pool.inline
         params = sk.skiing_params(sk.TARGET_WEIGHTS, sticky_prob=0.0, frameskip=FRAMESKIP)
         reset, self.play = make_rollout(self.env, params, args.seeds, args.envs, args.steps,
@@ -220,9 +222,9 @@ def measure_all(args) -> list[dict]:
     """Every (worker count, rollout) setup in turn within each repeat; per-setup medians,
     the overhead against its own Python replay and the speed-up against 1 worker's plain
     rollout (for the loop: 1 worker's loop)."""
-    combos = [(w, p, i) for w in args.workers for p in args.rollouts for i in args.inline
-              if w > 1 or not i]  # (1 worker: inline means nothing)
-    setups = [Setup(w, p, i, args) for w, p, i in dict.fromkeys(combos)]
+    combos = [(w, p, i, c) for w in args.workers for p in args.rollouts for i in args.inline
+              for c in args.callbacks if w > 1 or not i]  # (1 worker: inline means nothing)
+    setups = [Setup(w, p, i, c, args) for w, p, i, c in dict.fromkeys(combos)]
     try:
         for i in range(args.repeats):
             for st in setups:
@@ -231,12 +233,14 @@ def measure_all(args) -> list[dict]:
         for st in setups:
             st.env.close()
     n = args.seeds * args.envs * args.steps
-    base = {(st.workers, st.pipelined): st for st in setups}.get((1, False))
+    base = {(st.workers, st.pipelined, st.callback): st for st in setups}.get(
+        (1, False, args.callbacks[0]))
     out = []
     for st in setups:
         med = {k: statistics.median(r[k] for r in st.rows) for k in st.rows[0]}
         mode = "pipelined" if st.pipelined else "plain"
         r = dict(workers=st.workers, rollout=mode + (", worker 0 inline" if st.inline else ""),
+                 callback=st.callback,
                  compile_s=st.compile_s, jax_sps=n / med["jax_s"],
                  py_sps=n / med["py_s"], busy=med["busy"], host_ms=med["host_ms"],
                  outside_ms=med["outside_ms"], loop_ms=med["loop_ms"],
@@ -263,27 +267,32 @@ def main(argv=None) -> None:
                     choices=["plain", "pipelined"])
     ap.add_argument("--inline", nargs="+", default=["no", "yes"], choices=["no", "yes"],
                     help="pools with worker 0 in this process (yes) and without (no)")
+    ap.add_argument("--callbacks", nargs="+", default=["buffer"], choices=list(CALLBACKS),
+                    help="host-call mechanisms (envs.ale_pool.CALLBACKS); speed-ups are "
+                         "against the first one's 1-worker plain rollout")
     args = ap.parse_args(argv)
     args.rollouts = [r == "pipelined" for r in args.rollouts]
     args.inline = [i == "yes" for i in args.inline]
     load0 = os.getloadavg()[0]
     rows = measure_all(args)
     cpu = platform.processor() or platform.machine()
+    flags = os.environ.get("XLA_FLAGS", "").strip() or "none"
     print(f"\nALE Skiing, {args.seeds} seeds x {args.envs} envs, {args.steps} steps, frame "
           f"skip {FRAMESKIP}; median of {args.repeats}; {cpu}, jax {jax.__version__}, "
           f"{len(os.sched_getaffinity(0))} cores, load average {load0:.1f} before, "
-          f"{os.getloadavg()[0]:.1f} after\n")
-    print("| workers | rollout | jitted rollout (agent steps/s) "
+          f"{os.getloadavg()[0]:.1f} after; XLA_FLAGS: {flags}\n")
+    print("| workers | rollout | callback | jitted rollout (agent steps/s) "
           "| Python loop, same frames (steps/s) "
           "| callback overhead | speed-up vs 1 worker, plain (rollout / loop) "
           "| rollout step: host + outside (ms) | loop step (ms) "
           "| worker CPU s per wall s (rollout) | compile + warm-up (s) "
           "| policy loop: Python loop + jitted policy (steps/s) | vs policy loop |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         speed = (f"{r['speedup_jax']:.2f}x / {r['speedup_py']:.2f}x"
                  if "speedup_jax" in r else "n/a")
-        print(f"| {r['workers']} | {r['rollout']} | {r['jax_sps']:,.0f} | {r['py_sps']:,.0f} | "
+        print(f"| {r['workers']} | {r['rollout']} | {r['callback']} | {r['jax_sps']:,.0f} | "
+              f"{r['py_sps']:,.0f} | "
               f"{100 * r['overhead']:+.1f}% | {speed} | "
               f"{r['host_ms']:.2f} + {r['outside_ms']:.2f} | {r['loop_ms']:.2f} | "
               f"{r['busy']:.2f} | {r['compile_s']:.1f} | {r['policy_sps']:,.0f} | "

@@ -276,6 +276,8 @@ def parse_skiing(text: str) -> list[dict]:
 
         rows.append({"cells": cells, "workers": int(cells["workers"]),
                      "rollout": cells.get("rollout", "plain"),
+                     # (tables before the column existed were all pure_callback's)
+                     "callback": cells.get("callback", "pure"),
                      "rollout_sps": num("jitted rollout"), "loop_sps": num("Python loop"),
                      "overhead": num("callback overhead", percent=True),
                      "policy_loop_sps": num("policy loop"),

@@ -3,13 +3,18 @@
 Why this shape
 --------------
 Skiing is the one env that is not pure JAX: its dynamics live in a C++ Atari emulator on
-the host. `pool_step` is a `jax.pure_callback` with `vmap_method="broadcast_all"`, so under
+the host. `pool_step` is a host callback with `vmap_method="broadcast_all"`, so under
 `vmap` over seeds and envs the callback sees the whole (seeds, envs) batch at once: every
 emulator advances in ONE host call per agent step, inside the same `lax.scan` as the
-policy. ALE holds the GIL while it emulates, so threads would not run in parallel; the
-emulators live in worker processes (`envs/_ale_worker.py`, started without JAX), and a
-step's inputs and outputs travel through one shared-memory block (rows indexed by slot),
-the pipes carrying only a few bytes of command per worker and step. With `inline=True`
+policy. The callback is `jax.experimental.buffer_callback` by default (`callback="buffer"`:
+the host function reads XLA's input buffer and writes its result in place) or
+`jax.pure_callback` (`callback="pure"`: it `device_put`s its operand and converts its
+result on every call, which cost about 0.1 ms a call here, most of the JAX side of a
+Skiing step; benchmarks/RESULTS.md). ALE holds the GIL while it emulates, so threads
+would not run in parallel; the emulators live in worker processes (`envs/_ale_worker.py`,
+started without JAX), and a step's inputs and outputs travel through one shared-memory
+block (rows indexed by slot), the pipes carrying only a few bytes of command per worker
+and step. With `inline=True`
 worker 0 is the calling process itself: it emulates its share inside the step call while
 the worker processes emulate theirs (where the workers take every core, the caller would
 otherwise only wait).
@@ -753,7 +758,55 @@ def _host_collect(packed):
     return out.reshape(batch + (RAM_SIZE + 4,))
 
 
-def pool_allocate(handle: jax.Array, key: jax.Array, first_half=None):
+CALLBACKS = ("buffer", "pure")  # how the host functions are called from XLA (module doc)
+
+
+def check_callback(callback: str) -> str:
+    """`callback` if it names a known host-call mechanism, else a ValueError naming them."""
+    if callback not in CALLBACKS:
+        raise ValueError(f"callback must be one of {CALLBACKS}, got {callback!r}")
+    if callback == "buffer" and _buffer_callback() is None:
+        raise ValueError(
+            f"callback='buffer' needs jax.experimental.buffer_callback, which jax "
+            f"{jax.__version__} lacks; use callback='pure' or the pinned jax (constraints.txt)"
+        )
+    return callback
+
+
+@functools.cache
+def _buffer_callback():
+    try:
+        from jax.experimental.buffer_callback import buffer_callback
+    except ImportError:
+        return None
+    return buffer_callback
+
+
+@functools.lru_cache(maxsize=64)
+def _writer(host):
+    """`host(*numpy operands) -> results` as a buffer callback body: the operands are
+    copied out of XLA's buffers (which live only during the call, and the pool may keep
+    a row, e.g. the slots of a step in flight) and the results written into XLA's."""
+
+    def write(ctx, out, *operands):
+        del ctx
+        res = host(*(np.asarray(x).copy() for x in operands))
+        for buf, value in zip(jax.tree.leaves(out), jax.tree.leaves(res), strict=True):
+            np.asarray(buf)[...] = value
+
+    return write
+
+
+def _host_call(host, result, *operands, callback: str = "buffer"):
+    """`host(*operands) -> result` on the host, batched (`vmap_method="broadcast_all"`:
+    under any `vmap` it is called once with the whole batch)."""
+    if check_callback(callback) == "pure":
+        return jax.pure_callback(host, result, *operands, vmap_method="broadcast_all")
+    call = _buffer_callback()(_writer(host), result, vmap_method="broadcast_all")
+    return call(*operands)
+
+
+def pool_allocate(handle: jax.Array, key: jax.Array, first_half=None, callback="buffer"):
     """Reset callback: `(slot, seq, ram)` of a fresh emulator at the course start.
 
     `key` only carries the batch shape (the emulators are deterministic); under `vmap` all
@@ -768,10 +821,9 @@ def pool_allocate(handle: jax.Array, key: jax.Array, first_half=None):
         jax.ShapeDtypeStruct((), jnp.int32),
         jax.ShapeDtypeStruct((RAM_SIZE,), jnp.uint8),
     )
-    host = functools.partial(_host_allocate, first_half=first_half)
-    return jax.pure_callback(
-        host, out, jnp.asarray(handle, jnp.int32), key, vmap_method="broadcast_all"
-    )
+    host = _host_allocate if first_half is None else functools.partial(
+        _host_allocate, first_half=first_half)
+    return _host_call(host, out, jnp.asarray(handle, jnp.int32), key, callback=callback)
 
 
 def _pack_step(handle, slot, seq, reset, frame_actions) -> jax.Array:
@@ -783,7 +835,7 @@ def _pack_step(handle, slot, seq, reset, frame_actions) -> jax.Array:
     return jnp.concatenate([scalars, jnp.asarray(frame_actions, jnp.int32)])
 
 
-def pool_step(handle, slot, seq, reset, frame_actions):
+def pool_step(handle, slot, seq, reset, frame_actions, callback="buffer"):
     """Step callback: `(ram (128,) uint8, native reward float32)` after `frame_actions`.
 
     `frame_actions` (F,) int32 holds one minimal-action index per emulated frame, -1 for
@@ -793,23 +845,24 @@ def pool_step(handle, slot, seq, reset, frame_actions):
     row, the RAM and the reward's 4 bytes into a uint8 row): `jax.pure_callback` pays a
     `device_put` per operand and a conversion per result on every call, which with five
     operands and two results cost more than the JAX side of the whole env step.
+    `callback`: the host-call mechanism (`CALLBACKS`, module doc).
     """
     packed = _pack_step(handle, slot, seq, reset, frame_actions)
     out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
-    res = jax.pure_callback(_host_step, out, packed, vmap_method="broadcast_all")
+    res = _host_call(_host_step, out, packed, callback=callback)
     return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)
 
 
-def pool_submit(handle, slot, seq, reset, frame_actions) -> jax.Array:
+def pool_submit(handle, slot, seq, reset, frame_actions, callback="buffer") -> jax.Array:
     """First half of `pool_step`: start the step on the workers and return its ticket
     (int32) at once. The emulators run while the caller's JAX code goes on (the policy of
     the other half-batch in a pipelined rollout); `pool_collect` waits for them."""
     packed = _pack_step(handle, slot, seq, reset, frame_actions)
     out = jax.ShapeDtypeStruct((), jnp.int32)
-    return jax.pure_callback(_host_submit, out, packed, vmap_method="broadcast_all")
+    return _host_call(_host_submit, out, packed, callback=callback)
 
 
-def pool_collect(handle, slot, ticket, after):
+def pool_collect(handle, slot, ticket, after, callback="buffer"):
     """Second half of `pool_step`: `(ram, native reward)` of the step `ticket`.
 
     `after` (int32, any value) is a data dependence only: XLA orders callbacks by data
@@ -821,5 +874,5 @@ def pool_collect(handle, slot, ticket, after):
         jnp.asarray(ticket, jnp.int32), jnp.asarray(after, jnp.int32),
     ])
     out = jax.ShapeDtypeStruct((RAM_SIZE + 4,), jnp.uint8)
-    res = jax.pure_callback(_host_collect, out, packed, vmap_method="broadcast_all")
+    res = _host_call(_host_collect, out, packed, callback=callback)
     return res[:RAM_SIZE], jax.lax.bitcast_convert_type(res[RAM_SIZE:], jnp.float32)

@@ -28,7 +28,9 @@ CODE_RUBBLE = (6, 0, 0)  # red ball
 CODE_GOAL = (8, 1, 0)  # green goal: the victim in USAR
 AGENT_OBJECT, AGENT_COLOUR = 10, 0
 
-DIR_VEC = jnp.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=jnp.int32)
+# numpy, not jnp: a jnp constant here would start JAX's backends at `import envs`, before an
+# env can ask for the XLA flags it needs (`envs.xla_flags`).
+DIR_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int32)
 
 
 def base_codes(cells: np.ndarray) -> np.ndarray:
@@ -45,7 +47,7 @@ def turn(direction: jax.Array, action: jax.Array) -> jax.Array:
 
 
 def front_cell(pos: jax.Array, direction: jax.Array) -> jax.Array:
-    return pos + DIR_VEC[direction]
+    return pos + jnp.asarray(DIR_VEC)[direction]
 
 
 def encode(

@@ -1,7 +1,7 @@
 """ALE Skiing (SPEC.md "ALE Skiing"): the Atari emulator on the host, RAM features in JAX.
 
-The emulators live in `envs.ale_pool` (worker processes, one batched `jax.pure_callback`
-per agent step under any `vmap`); this module turns their RAM into observations, events,
+The emulators live in `envs.ale_pool` (worker processes, one batched host callback per
+agent step under any `vmap`); this module turns their RAM into observations, events,
 rewards and episode ends, all in JAX. Actions are NOOP / RIGHT / LEFT (ALE's minimal set);
 rewards are never clipped.
 
@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs import ale_pool
+from envs import ale_pool, xla_flags
 from envs.core import Environment, first_half
 
 EVENT_NAMES = ("gate_passed", "gate_missed", "fall", "time")
@@ -241,6 +241,9 @@ class Skiing(Environment):
     on workers of its own); "auto" pipelines when the workers leave a core free.
     `inline`: worker 0 is this process (`envs.ale_pool.AlePool`); "auto" where the workers
     take every core and the rollout is not pipelined.
+    `callback`: how XLA calls the pool, "buffer" (`jax.experimental.buffer_callback`, the
+    default) or "pure" (`jax.pure_callback`, about 0.1 ms more per call here); the two
+    give the same trajectories (`envs.ale_pool` module doc).
     """
 
     event_names = EVENT_NAMES
@@ -261,8 +264,19 @@ class Skiing(Environment):
         max_frameskip: int = 4,
         pipeline: bool | str = "auto",
         inline: bool | str = "auto",
+        callback: str = "buffer",
     ):
         self.name = name
+        self.callback = ale_pool.check_callback(callback)
+        # XLA's default CPU schedule orders a program to run many operations at once, so
+        # a rollout's loop body runs on XLA's worker threads, where every host callback
+        # pays for a Python thread state and thread hand-overs. Its memory-ordered
+        # schedule keeps the step in the calling thread: a rollout step's JAX side with a
+        # no-op host function 79 -> 24 us (2 seeds x 8 envs, benchmarks/RESULTS.md). A
+        # process-wide setting (`envs.xla_flags`), so asked for before JAX starts.
+        self.sequential_schedule = xla_flags.request(
+            "xla_cpu_enable_concurrency_optimized_scheduler", "false",
+            "each Skiing step's host callback then costs about 0.05 ms more")
         for arg, value in (("pipeline", pipeline), ("inline", inline)):
             if value not in (True, False, "auto"):
                 raise ValueError(f"{arg} must be True, False or 'auto', got {value!r}")
@@ -319,7 +333,8 @@ class Skiing(Environment):
 
     def reset_env(self, key, params):
         slot, seq, ram = ale_pool.pool_allocate(
-            jnp.int32(self.pool.handle), key, first_half if self.pipelined else None
+            jnp.int32(self.pool.handle), key, first_half if self.pipelined else None,
+            callback=self.callback,
         )
         z, zf = jnp.int32(0), jnp.float32(0.0)
         state = SkiingState(
@@ -350,7 +365,8 @@ class Skiing(Environment):
     def step_env(self, key, state: SkiingState, action, params):
         frames = self.frame_actions(key, state, action, params)
         ram, native = ale_pool.pool_step(
-            state.handle, state.slot, state.seq, state.needs_reset, frames
+            state.handle, state.slot, state.seq, state.needs_reset, frames,
+            callback=self.callback,
         )
         return self._after_host(state, frames, ram, native, params)
 
@@ -416,7 +432,8 @@ class Skiing(Environment):
         key_step, _ = jax.random.split(key)
         frames = self.frame_actions(key_step, state, jnp.asarray(action, jnp.int32), params)
         ticket = ale_pool.pool_submit(
-            state.handle, state.slot, state.seq, state.needs_reset, frames
+            state.handle, state.slot, state.seq, state.needs_reset, frames,
+            callback=self.callback,
         )
         return SkiingPending(state=state, frames=frames, ticket=ticket)
 
@@ -428,7 +445,8 @@ class Skiing(Environment):
         params = self.default_params if params is None else params
         state = pending.state
         after = pending.ticket if after is None else after
-        ram, native = ale_pool.pool_collect(state.handle, state.slot, pending.ticket, after)
+        ram, native = ale_pool.pool_collect(state.handle, state.slot, pending.ticket, after,
+                                            callback=self.callback)
         outs = self._after_host(state, pending.frames, ram, native, params)
         return self._auto_reset(params, *self._transition_from(state, params, *outs))
 

@@ -179,6 +179,12 @@ def test_skiing_table_is_parsed_from_the_scripts_output():
     assert rows[0]["rollout_sps"] == 1949 and rows[0]["loop_sps"] == 2528
     assert rows[0]["overhead"] == pytest.approx(0.297) and rows[1]["overhead"] == -0.035
     assert rows[0]["policy_loop_sps"] == 2001 and rows[1]["vs_policy_loop"] == pytest.approx(0.071)
+    assert [r["callback"] for r in rows] == ["pure", "pure"]  # before the column existed
+    with_column = out.replace("| rollout |", "| rollout | callback |").replace(
+        "| plain |", "| plain | buffer |").replace("| pipelined |", "| pipelined | pure |")
+    rows = suite.parse_skiing(with_column)
+    assert [r["callback"] for r in rows] == ["buffer", "pure"]
+    assert rows[0]["rollout_sps"] == 1949 and rows[1]["overhead"] == -0.035
     assert suite.parse_skiing("no table here") == []
 
 

@@ -612,6 +612,25 @@ def test_pipelined_rollout_same_key_same_trajectories(env):
     assert not np.array_equal(a.action, c.action)
 
 
+@pytest.mark.timeout(120)
+def test_buffer_and_pure_callbacks_give_the_same_trajectories(env):
+    """The two host-call mechanisms (`ale_pool.CALLBACKS`) are one bridge: reset and step
+    give the same trajectories. (The pipelined rollout's submit / collect equal `step`
+    under the default one: `test_step_begin_then_finish_is_step`.)"""
+    assert env.callback == "buffer"
+    pure = envs.make("skiing", num_workers=1, callback="pure")
+    try:
+        p = env.task("target")
+        a, b = (rollout(e, p, jax.random.key(11)) for e in (env, pure))
+        for k in ("ram", "reward", "obs"):
+            np.testing.assert_array_equal(a[k], b[k])
+        assert a["info"]["episode_done"].any()  # the auto-reset's restart is covered too
+    finally:
+        pure.close()
+    with pytest.raises(ValueError, match=r"callback must be one of \('buffer', 'pure'\)"):
+        envs.make("skiing", callback="fast")
+
+
 @pytest.mark.timeout(60)
 def test_pool_steps_in_flight_are_ordered_and_never_mixed():
     fresh = envs.make("skiing", num_workers=2)
