@@ -244,6 +244,9 @@ class Skiing(Environment):
     `callback`: how XLA calls the pool, "buffer" (`jax.experimental.buffer_callback`, the
     default) or "pure" (`jax.pure_callback`, about 0.1 ms more per call here); the two
     give the same trajectories (`envs.ale_pool` module doc).
+    `sequential_schedule` (after construction): whether this process's XLA uses the
+    memory-ordered CPU schedule the env asks for (`envs.xla_flags`; False where JAX had
+    started before the env was made, or the user's XLA_FLAGS say otherwise).
     """
 
     event_names = EVENT_NAMES
