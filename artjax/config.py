@@ -24,6 +24,7 @@ ADVISING_METHODS = ("non_adaptive", "ideal", "art", "art_joint", "iaa")
 ADAPTING_METHODS = ("art", "art_joint")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
 MEMBER_LOOPS = ("auto", "vmap", "map")
+CONV_ALGORITHMS = ("auto", "im2col", "winograd")
 PRESET_ENVS = ("navigation", "usar", "usar10", "pacman", "skiing")
 
 
@@ -41,6 +42,12 @@ class NetworkConfig:
     `objects`: dense `hidden` on a compact fixed encoding of grid observations: for each
     code of `object_codes`, the columns and rows that hold it, and the agent's direction.
     `one_hot`: one-hot every channel of grid observations instead of raw integer codes.
+    `conv_algorithm`: how the 2x2 convolutions are computed, the same function either way
+    up to float32 rounding: `im2col` (one matrix product of the four shifted views),
+    `winograd` (F(3x3, 2x2) minimal filtering, `artjax.winograd`: 2.25x fewer multiply-adds)
+    or `auto`: Winograd where it measured faster on the CPU (layers with at least 64 input
+    channels whose output sides are multiples of 3, e.g. the authors' CNN's last layer),
+    im2col elsewhere.
     """
 
     kind: str = "mlp"
@@ -50,6 +57,7 @@ class NetworkConfig:
     num_codes: int = 11
     activation: str = "tanh"
     object_codes: tuple[int, ...] = (6, 8, 10)
+    conv_algorithm: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -469,6 +477,11 @@ def _validate_ppo(p: PPOConfig, prefix: str) -> None:
         )
     if p.network.activation not in ("tanh", "relu"):
         raise ConfigError(f"{prefix}network.activation: use 'tanh' or 'relu'")
+    if p.network.conv_algorithm not in CONV_ALGORITHMS:
+        raise ConfigError(
+            f"{prefix}network.conv_algorithm: unknown algorithm {p.network.conv_algorithm!r}; "
+            f"known: {', '.join(CONV_ALGORITHMS)}"
+        )
 
 
 def _validate_reward_model(cfg: RunConfig) -> None:

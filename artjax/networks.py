@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from artjax import winograd
 from artjax.config import NetworkConfig
 
 MASKED_LOGIT = -1e9  # finite, so masked entries give exact zeros in softmax and entropy
@@ -38,15 +39,24 @@ class Conv2x2(nn.Module):
     first layer: 12.8 ms vs 3.4 ms a 256-sample minibatch). Autodiff's input gradient (a
     product, then the four shifted views' gradients added back) beat a hand-written "full"
     convolution of the padded gradient (3.95 ms vs 6.84 ms for the last layer), so it is
-    left to autodiff."""
+    left to autodiff.
+
+    `algorithm="winograd"` computes the same convolution by `artjax.winograd.conv2x2`
+    (F(3x3, 2x2), 2.25x fewer multiply-adds, its own backward pass); equal up to float32
+    rounding."""
 
     features: int
+    algorithm: str = "im2col"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        if self.algorithm == "winograd":
+            return winograd.conv2x2(x, kernel) + bias
+        if self.algorithm != "im2col":
+            raise ValueError(f"Conv2x2 algorithm {self.algorithm!r}: use 'im2col' or 'winograd'")
         patches = jnp.concatenate(
             [x[..., :-1, :-1, :], x[..., :-1, 1:, :], x[..., 1:, :-1, :], x[..., 1:, 1:, :]],
             axis=-1,
@@ -55,14 +65,88 @@ class Conv2x2(nn.Module):
         return out.reshape((*patches.shape[:-1], self.features)) + bias
 
 
-def max_pool_2x2(x: jax.Array) -> jax.Array:
-    """2x2, stride-2 max-pooling (VALID, an odd last row/column dropped) as a reshape and a
-    max: `nn.max_pool`'s result, with a cheaper backward pass than XLA's select-and-scatter
-    on the CPU."""
-    *lead, h, w, c = x.shape
-    h2, w2 = h // 2, w // 2
-    x = x[..., : 2 * h2, : 2 * w2, :].reshape((*lead, h2, 2, w2, 2, c))
-    return x.max(axis=(-4, -2))
+@jax.custom_vjp
+def max_first(x: jax.Array) -> jax.Array:
+    """`x.max(axis=0)` whose gradient goes to the first maximal entry along axis 0, as
+    the gradients of `nn.max_pool` and torch's pooling do, by a chain of selects, instead
+    of jnp's even split among ties (an equality mask, its count and a division over the
+    whole input, several times dearer here)."""
+    return x.max(axis=0)
+
+
+def _max_first_fwd(x):
+    y = x.max(axis=0)
+    return y, (x, y)
+
+
+def _max_first_bwd(res, dy):
+    x, y = res
+    taken = jnp.zeros(y.shape, bool)
+    parts = []
+    for k in range(x.shape[0]):
+        win = (x[k] == y) & ~taken
+        taken = taken | win
+        parts.append(jnp.where(win, dy, jnp.zeros_like(dy)))
+    return (jnp.stack(parts),)
+
+
+max_first.defvjp(_max_first_fwd, _max_first_bwd)
+
+
+class Conv2x2ReLUPool(nn.Module):
+    """A 2x2 convolution, ReLU and 2x2 stride-2 max-pool in one: the authors' CNN's first
+    layer, with the parameters of `Conv2x2` (`kernel` (2, 2, C, out), `bias`) and the value
+    of `nn.max_pool(nn.relu(nn.Conv(out, (2, 2), padding="VALID")(x)), (2, 2), (2, 2))`.
+
+    Computed so that nothing runs on the pool's 6-D (..., H/2, 2, W/2, 2, C) view: the
+    im2col patches are gathered separately for each of the four pool offsets, one matrix
+    product covers all four, and the pool is a maximum over that leading axis of 4 (see
+    `max_first`), taken before the bias and the ReLU (both monotone, so the order does
+    not change the value). With the pool as a reshape and a max after the ReLU, the ReLU,
+    the max and their gradients on the 6-D view cost about as much as the layer's products
+    (27 of 199 ms of a 256-sample forward and backward pass of both towers on one core:
+    XLA:CPU's element-wise loops over high-rank broadcast shapes are slow), and jnp's max
+    gradient (an equality mask, its count and a division) alone 14 ms. Whole PPO updates:
+    RESULTS.md, session 12. Where several entries of a window tie for the maximum the
+    gradient goes to the first in (row, column) order, as `nn.max_pool`'s does. The
+    convolution's outputs in an odd last row or column, which the pool drops, are not
+    computed."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        *lead, h, w, c = x.shape
+        h2, w2 = (h - 1) // 2, (w - 1) // 2
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+
+        def tap(r, s):  # x[..., 2p + r, 2q + s, :] for p < h2, q < w2
+            return x[..., r : r + 2 * h2 - 1 : 2, s : s + 2 * w2 - 1 : 2, :]
+
+        offsets = [
+            jnp.concatenate([tap(i, j), tap(i, j + 1), tap(i + 1, j), tap(i + 1, j + 1)], axis=-1)
+            for i in (0, 1) for j in (0, 1)
+        ]
+        patches = jnp.stack(offsets).reshape(-1, 4 * c)
+        out = (patches @ kernel.reshape(4 * c, self.features)).reshape(4, -1, self.features)
+        out = nn.relu(max_first(out) + bias)
+        return out.reshape(*lead, h2, w2, self.features)
+
+
+WINOGRAD_MIN_CHANNELS = 64  # measured faster than im2col from here (`conv_algorithm="auto"`)
+
+
+def conv_algorithm(cfg: NetworkConfig, in_shape: tuple[int, ...]) -> str:
+    """The algorithm `cfg.conv_algorithm` gives a 2x2 convolution of an input shaped
+    `in_shape` (..., H, W, C): `auto` picks Winograd only where it measured faster than
+    im2col on the CPU (RESULTS.md, session 12): whole 3x3 output tiles and at least 64
+    input channels (the authors' CNN's 7x7x64 -> 6x6x128 layer); on its 8x8x32 and
+    17x17x3 layers it was on par or slower."""
+    if cfg.conv_algorithm != "auto":
+        return cfg.conv_algorithm
+    wide = in_shape[-1] >= WINOGRAD_MIN_CHANNELS
+    return "winograd" if wide and winograd.divides_output(in_shape) else "im2col"
 
 
 class Tower(nn.Module):
@@ -81,10 +165,11 @@ class Tower(nn.Module):
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
-                x = Conv2x2(c, name=f"Conv_{i}")(x)
-                x = nn.relu(x)
                 if cfg.kind == "authors_cnn" and i == 0:
-                    x = max_pool_2x2(x)
+                    x = Conv2x2ReLUPool(c, name=f"Conv_{i}")(x)
+                    continue
+                x = Conv2x2(c, conv_algorithm(cfg, x.shape), name=f"Conv_{i}")(x)
+                x = nn.relu(x)
             x = x.reshape((*x.shape[:-3], -1))
         elif cfg.kind != "objects":
             x = x.reshape((*x.shape[: x.ndim - self.obs_rank], -1))
@@ -175,8 +260,13 @@ class ActorCritic(nn.Module):
         return self.critic(self.features(obs))[..., 0]
 
 
-def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int) -> int:
-    """Multiply-add FLOPs (2 per MAC) of one forward pass of actor plus critic."""
+def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int,
+                executed: bool = False) -> int:
+    """Multiply-add FLOPs (2 per MAC) of one forward pass of actor plus critic, the
+    convolutions counted as direct ones (the network's nominal arithmetic, what a FLOP/s
+    figure against the matmul peak is defined by). `executed=True` counts the products
+    actually run instead: a Winograd layer (`conv_algorithm`) does (m+1)^2 per m x m
+    output block and channel pair, padded blocks included, instead of 4 m^2."""
     params = ActorCritic(cfg, num_actions, len(obs_shape)).init(
         jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape), jnp.uint8)
     )
@@ -188,8 +278,16 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
         for name in sorted(layers, key=lambda n: (not n.startswith("Conv"), int(n.split("_")[1]))):
             kernel = layers[name]["kernel"]
             if name.startswith("Conv"):
+                c_in = kernel.shape[-2]
+                wino = (executed and not (cfg.kind == "authors_cnn" and name == "Conv_0")
+                        and conv_algorithm(cfg, (h, w, c_in)) == "winograd")
                 h, w = h - 1, w - 1
-                total += 2 * h * w * kernel.size
+                if wino:
+                    m = winograd.DEFAULT_TILE
+                    blocks = -(-h // m) * -(-w // m)
+                    total += 2 * blocks * (m + 1) ** 2 * kernel.size // 4
+                else:
+                    total += 2 * h * w * kernel.size
                 if cfg.kind == "authors_cnn" and name == "Conv_0":
                     h, w = h // 2, w // 2
             else:

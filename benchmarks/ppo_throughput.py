@@ -6,7 +6,9 @@ authors' 32-64-128 CNN (matrix arithmetic dominates). Each measurement runs in i
 process (so peak RSS is its own); the first update (compilation for JAX) is reported
 apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout forward
 + 0.5 critic on `final_obs` + 3 x epochs for the update's forward and backward), set
-against this machine's float32 matmul peak measured in the same run.
+against this machine's float32 matmul peak measured in the same run: the nominal FLOPs
+(convolutions counted as direct ones) and, for the JAX side, the products it executes
+(fewer: the authors' CNN's last layer runs by Winograd's F(3x3, 2x2), `artjax.winograd`).
 
     python benchmarks/ppo_throughput.py                  # both regimes
     python benchmarks/ppo_throughput.py --regimes objects --updates 4
@@ -41,6 +43,18 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
         f(a).block_until_ready()
         best = min(best, time.perf_counter() - t0)
     return 2 * n**3 / best
+
+
+def add_flop_rates(row: dict, peak: float) -> None:
+    """The row's FLOP/s against the matmul peak: `fraction_of_matmul_peak` from the
+    network's nominal FLOPs (convolutions counted as direct ones, the same for both
+    sides), `..._executed` from the products actually run (fewer where a layer runs by
+    Winograd's algorithm; torch runs direct convolutions)."""
+    steps = row["flops_per_step_factor"] * row["steps_per_s"]
+    row["achieved_flops_per_s"] = row["flops_forward"] * steps
+    row["fraction_of_matmul_peak"] = row["achieved_flops_per_s"] / peak
+    executed = row.get("flops_forward_executed", row["flops_forward"])
+    row["fraction_of_matmul_peak_executed"] = executed * steps / peak
 
 
 def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
@@ -82,6 +96,9 @@ def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
             "batch_size": cfg.ppo.batch_size,
             "first_update_s": first, "update_s": times,
             "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
+            "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
+                                                  executed=True),
+            "conv_algorithm": net.conv_algorithm,
             "flops_per_step_factor": 1.5 + 3 * cfg.ppo.num_epochs}
 
 
@@ -194,14 +211,12 @@ def main(argv=None):
                  if network == "objects" else [("jax", 2, 2), ("pinned", 2, 1)])
         if len(os.sched_getaffinity(0)) < 2:
             plan = [p for p in plan if p[0] != "pinned"]
-        updates = args.updates if network == "objects" else 1
+        updates = args.updates
         base = None
         for impl, seeds, devices in plan:
             row = sub("--one", impl, "--network", network, "--seeds", str(seeds),
                       "--updates", str(updates), devices=devices)
-            flops = row["flops_forward"] * row["flops_per_step_factor"] * row["steps_per_s"]
-            row["achieved_flops_per_s"] = flops
-            row["fraction_of_matmul_peak"] = flops / peak
+            add_flop_rates(row, peak)
             if impl == "torch":
                 base = row["steps_per_s"]
             row["ratio_vs_torch"] = row["steps_per_s"] / base if base else None

@@ -148,6 +148,8 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
                      r["seeds"], r.get("devices", "-"), _f(r["steps_per_s"]),
                      _ratio(r.get("ratio_vs_torch")),
                      _f(100 * r["fraction_of_matmul_peak"], "{:.1f}%"),
+                     _f(100 * r.get("fraction_of_matmul_peak_executed",
+                                    r["fraction_of_matmul_peak"]), "{:.1f}%"),
                      _f(r.get("first_update_s"), "{:.1f} s"),
                      _f(r.get("peak_rss_mb"), "{:,.0f} MB")])
     jax_rows = [r for r in part.get("rows", []) if not r["impl"].startswith("torch")]
@@ -161,10 +163,14 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
     lines = [f"Command: `{part.get('command', '')}`; SPEC.md's USAR settings (batch 8192 = 64 "
              f"envs x 128 steps, minibatch 256, 4 epochs); steps/s from the median of "
              f"{part.get('timed_updates', '?')} timed updates after the first (compiling) one; "
-             f"float32 matmul peak in this run **{_f(peak and peak / 1e9, '{:.0f}')} GFLOP/s**.",
+             f"float32 matmul peak in this run **{_f(peak and peak / 1e9, '{:.0f}')} GFLOP/s**. "
+             "`of matmul peak`: the network's nominal FLOPs (convolutions counted as direct "
+             "ones, the same for both sides) per second over that peak; `executed`: the "
+             "products each side actually runs (the JAX side runs the CNN's 7x7x64 -> "
+             "6x6x128 layer by Winograd's F(3x3, 2x2), 2.25x fewer multiply-adds there).",
              ""]
     lines += _table(["network", "side", "seeds", "devices", "steps/s (all seeds)", "vs torch",
-                     "of matmul peak", "first update", "peak RSS"], rows)
+                     "of matmul peak", "executed", "first update", "peak RSS"], rows)
     return lines, target
 
 
@@ -290,8 +296,12 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
                      f"{cnn['ratio_vs_torch']:.2f}x (best JAX row: {cnn['seeds']} seed(s), "
                      f"{_layout(cnn)})" if cnn else "not measured",
                      _speed(cnn["ratio_vs_torch"] >= 3 if cnn else None)])
+        executed = cp and cp.get("fraction_of_matmul_peak_executed")
         rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
-                     f"{100 * cp['fraction_of_matmul_peak']:.1f}%" if cp else "not measured",
+                     (f"{100 * cp['fraction_of_matmul_peak']:.1f}%"
+                      + (f" (nominal FLOPs; the products executed: {100 * executed:.1f}%)"
+                         if executed and abs(executed - cp["fraction_of_matmul_peak"]) > 1e-9
+                         else "")) if cp else "not measured",
                      _speed(cp["fraction_of_matmul_peak"] >= 0.8 if cp else None)])
     if env_t is not None:
         measured = "not measured"

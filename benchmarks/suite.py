@@ -38,6 +38,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.machine_info import cpu_model  # noqa: E402
+from benchmarks.ppo_throughput import add_flop_rates  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
@@ -179,9 +180,7 @@ class Suite:
             row = one(impl, "--network", network, "--seeds", seeds, "--updates", updates,
                       devices=devices, log=f"ppo_{network}_{impl}_{seeds}s_{devices}d.log")
             row["network"] = network
-            flops = row["flops_forward"] * row["flops_per_step_factor"] * row["steps_per_s"]
-            row["achieved_flops_per_s"] = flops
-            row["fraction_of_matmul_peak"] = flops / peak
+            add_flop_rates(row, peak)
             if impl == "torch":
                 base[network] = row["steps_per_s"]
             row["ratio_vs_torch"] = (row["steps_per_s"] / base[network]

@@ -44,6 +44,8 @@ def test_bad_run_fields_are_named(change, match):
         (dict(lr=-1.0), "ppo.lr: must be positive"),
         (dict(lr_schedule=((5, 1e-3), (0, 1e-4))), "ppo.lr_schedule: give"),
         (dict(network=C.NetworkConfig(kind="transformer")), "ppo.network.kind: unknown"),
+        (dict(network=C.NetworkConfig(conv_algorithm="fft")),
+         "ppo.network.conv_algorithm: unknown algorithm 'fft'; known: auto, im2col, winograd"),
     ],
 )
 def test_bad_ppo_fields_are_named(change, match):

@@ -48,8 +48,15 @@ def test_flop_counts():
     # Two towers of 867->64->64->(7 | 1) dense layers on raw codes.
     expect = 2 * (867 * 64 + 64 * 64 + 64 * 7) + 2 * (867 * 64 + 64 * 64 + 64)
     assert count_flops(mlp, (17, 17, 3), 7) == expect
-    authors = count_flops(C.NetworkConfig(kind="authors_cnn", hidden=()), (17, 17, 3), 7)
+    authors_cfg = C.NetworkConfig(kind="authors_cnn", hidden=())
+    authors = count_flops(authors_cfg, (17, 17, 3), 7)
     assert 5e6 < authors < 2e7
+    # the auto algorithm runs the 7x7x64 -> 6x6x128 layer as 4 blocks of 16 products
+    # instead of 36 x 4 per channel pair, in both towers
+    saved = 2 * 2 * (36 * 4 - 4 * 16) * 64 * 128
+    assert count_flops(authors_cfg, (17, 17, 3), 7, executed=True) == authors - saved
+    im2col = C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm="im2col")
+    assert count_flops(im2col, (17, 17, 3), 7, executed=True) == authors
 
 
 def test_conv2x2_equals_flax_conv():
@@ -104,10 +111,85 @@ def test_conv2x2_gradients_equal_flax_conv_gradients():
                                                                   atol=1e-4), batched, alone)
 
 
-def test_max_pool_2x2_equals_flax_max_pool():
+def _flax_conv_relu_pool(features):
     import flax.linen as nn
 
-    from artjax.networks import max_pool_2x2
+    class Reference(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            x = nn.relu(nn.Conv(features, (2, 2), padding="VALID", name="Conv")(x))
+            return nn.max_pool(x, (2, 2), strides=(2, 2))
 
-    x = jax.random.normal(jax.random.PRNGKey(2), (2, 17, 16, 3))
-    np.testing.assert_array_equal(max_pool_2x2(x), nn.max_pool(x, (2, 2), strides=(2, 2)))
+    return Reference()
+
+
+def test_conv_relu_pool_equals_flax_conv_relu_max_pool():
+    """The fused first layer gives nn.Conv + relu + nn.max_pool's values and gradients
+    with nn.Conv's parameters, on an odd-sized input (the pool drops the last row) and on
+    a mostly-zero one, where all-zero patches make whole windows tie at relu(bias) > 0
+    (the gradient then goes to one entry, the first, as nn.max_pool's does)."""
+    import flax.linen as nn
+
+    from artjax.networks import Conv2x2ReLUPool
+
+    ref = _flax_conv_relu_pool(8)
+    ours = Conv2x2ReLUPool(8)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(5), 3)
+    sparse = (jax.random.uniform(k1, (3, 17, 17, 3)) > 0.9).astype(jnp.float32)
+    for x in (jax.random.normal(k1, (3, 17, 14, 5)), sparse):
+        params = ref.init(k2, x)
+        params = jax.tree.map(lambda p: p + 0.05, params)
+        mine = {"params": params["params"]["Conv"]}
+        assert jax.tree.map(jnp.shape, ours.init(k2, x)) == jax.tree.map(jnp.shape, mine)
+        y_ref = ref.apply(params, x)
+        if x is sparse:  # the tie case is exercised: windows with a repeated positive max
+            z = nn.relu(nn.Conv(8, (2, 2), padding="VALID").apply(mine, x))
+            win = z[:, :16, :16].reshape(3, 8, 2, 8, 2, 8)
+            ties = jnp.sum(win == win.max(axis=(2, 4), keepdims=True), axis=(2, 4)) > 1
+            assert int(jnp.sum(ties & (win.max(axis=(2, 4)) > 0))) > 10
+        np.testing.assert_allclose(ours.apply(mine, x), y_ref, rtol=1e-5, atol=1e-5)
+        cot = jax.random.normal(k3, y_ref.shape)
+        g_ours = jax.jit(jax.grad(lambda p, x, c: jnp.sum(ours.apply(p, x) * c)))(mine, x, cot)
+        g_ref = jax.grad(lambda p, x, c: jnp.sum(ref.apply(p, x) * c))(params, x, cot)
+        g_ref = g_ref["params"]["Conv"]
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4),
+                     g_ours["params"], g_ref)
+
+
+def test_max_first_gives_the_gradient_to_the_first_maximum():
+    from artjax.networks import max_first
+
+    x = jnp.array([[1.0, 3.0, 2.0], [1.0, 3.0, 5.0], [0.0, 3.0, 5.0]])
+    np.testing.assert_array_equal(max_first(x), [1.0, 3.0, 5.0])
+    g = jax.grad(lambda x: jnp.sum(max_first(x) * jnp.array([1.0, 2.0, 3.0])))(x)
+    np.testing.assert_array_equal(g, [[1, 2, 0], [0, 0, 3], [0, 0, 0]])
+
+
+def test_conv_algorithms_give_the_same_network():
+    """`conv_algorithm` changes how the authors' CNN is computed, not what: im2col,
+    Winograd and auto agree (float32 rounding) on the values and gradients of both towers
+    with the same parameters; auto uses Winograd only on the 7x7x64 layer."""
+    from artjax.networks import ActorCritic, conv_algorithm
+
+    obs = jax.random.randint(jax.random.PRNGKey(1), (4, 17, 17, 3), 0, 11).astype(jnp.uint8)
+    nets = {a: ActorCritic(C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm=a), 7)
+            for a in ("im2col", "winograd", "auto")}
+    params = nets["im2col"].init(jax.random.PRNGKey(0), obs[:1])
+
+    def loss(p, net):
+        logits, v = net.apply(p, obs)
+        return jnp.sum(jax.nn.log_softmax(logits)[:, 0]) + jnp.sum(v ** 2)
+
+    ref_out = nets["im2col"].apply(params, obs)
+    ref_grad = jax.grad(loss)(params, nets["im2col"])
+    for a in ("winograd", "auto"):
+        out = jax.jit(nets[a].apply)(params, obs)
+        grad = jax.jit(jax.grad(loss), static_argnums=1)(params, nets[a])
+        for x, y in zip(jax.tree.leaves((out, grad)), jax.tree.leaves((ref_out, ref_grad)),
+                        strict=True):
+            # float32 rounding of sums taken in another order: relative to the array's scale
+            assert float(jnp.abs(x - y).max()) <= 1e-5 * float(jnp.abs(y).max()), a
+    auto = C.NetworkConfig(kind="authors_cnn", conv_algorithm="auto")
+    assert conv_algorithm(auto, (256, 7, 7, 64)) == "winograd"
+    assert conv_algorithm(auto, (256, 8, 8, 32)) == "im2col"
+    assert conv_algorithm(auto, (256, 8, 8, 64)) == "im2col"  # 7x7 output: padded tiles
