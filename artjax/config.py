@@ -47,7 +47,8 @@ class NetworkConfig:
     `winograd` (F(3x3, 2x2) minimal filtering, `artjax.winograd`: 2.25x fewer multiply-adds)
     or `auto`: Winograd where it measured faster on the CPU (layers with at least 64 input
     channels whose output sides are multiples of 3, e.g. the authors' CNN's last layer),
-    im2col elsewhere.
+    im2col elsewhere. The authors' CNN's first layer (convolution, ReLU and pool in one,
+    `Conv2x2ReLUPool`) always takes the im2col product.
     """
 
     kind: str = "mlp"
