@@ -134,6 +134,12 @@ class Conv2x2ReLUPool(nn.Module):
         return out.reshape(*lead, h2, w2, self.features)
 
 
+def pooled_layer(cfg: NetworkConfig, index: int) -> bool:
+    """Whether convolution `index` is the authors' CNN's first layer, which pools its
+    output (`Conv2x2ReLUPool`, always the im2col product)."""
+    return cfg.kind == "authors_cnn" and index == 0
+
+
 WINOGRAD_MIN_CHANNELS = 64  # measured faster than im2col from here (`conv_algorithm="auto"`)
 
 
@@ -165,7 +171,7 @@ class Tower(nn.Module):
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
-                if cfg.kind == "authors_cnn" and i == 0:
+                if pooled_layer(cfg, i):
                     x = Conv2x2ReLUPool(c, name=f"Conv_{i}")(x)
                     continue
                 x = Conv2x2(c, conv_algorithm(cfg, x.shape), name=f"Conv_{i}")(x)
@@ -278,9 +284,9 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
         for name in sorted(layers, key=lambda n: (not n.startswith("Conv"), int(n.split("_")[1]))):
             kernel = layers[name]["kernel"]
             if name.startswith("Conv"):
-                c_in = kernel.shape[-2]
-                wino = (executed and not (cfg.kind == "authors_cnn" and name == "Conv_0")
-                        and conv_algorithm(cfg, (h, w, c_in)) == "winograd")
+                pooled = pooled_layer(cfg, int(name.split("_")[1]))
+                wino = (executed and not pooled
+                        and conv_algorithm(cfg, (h, w, kernel.shape[-2])) == "winograd")
                 h, w = h - 1, w - 1
                 if wino:
                     m = winograd.DEFAULT_TILE
@@ -288,7 +294,7 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
                     total += 2 * blocks * (m + 1) ** 2 * kernel.size // 4
                 else:
                     total += 2 * h * w * kernel.size
-                if cfg.kind == "authors_cnn" and name == "Conv_0":
+                if pooled:
                     h, w = h // 2, w // 2
             else:
                 total += 2 * kernel.size
