@@ -284,9 +284,13 @@ def preset(env: str) -> RunConfig:
         lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
         num_epochs=3, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
     )
+    # USAR's network: the cheapest measured to learn its target task (issue 3, item 7;
+    # benchmarks/RESULTS.md, session 13): `objects` 32x32 reached 0.92 mean return over 5
+    # seeds at 4M steps and 1.03 at 7M (64x64: 0.91 / 1.06 at 2.4x the FLOPs; 16x16 and
+    # one layer of 32 reached 0.9 only at 6-7M, with seeds stuck near 0.75).
     usar_ppo = PPOConfig(
         lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
-        num_epochs=4, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
+        num_epochs=4, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(32, 32)),
     )
     presets = {
         "navigation": RunConfig(
@@ -315,12 +319,16 @@ def preset(env: str) -> RunConfig:
             reward_model=RewardModelConfig(teacher_steps=65_536, buffer_size=131_072),
         ),
     }
-    usar10_ppo = replace(usar_ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4)))
+    # USAR 10 rubble keeps the 64x64 `objects` MLP its results were measured with (the
+    # narrower USAR network was not checked on it).
+    usar10_ppo = replace(usar_ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4)),
+                         network=NetworkConfig(kind="objects", hidden=(64, 64)))
     presets["usar10"] = replace(
         presets["usar"], env="usar10", task="rubble_0.5", teacher_task="teacher",
         ppo=usar10_ppo,
         advice=AdviceConfig(burn_in=0, iftp=0.5, decay="ads", ads=5e-7, cutoff=1_000_000),
-        adapt=replace(presets["usar"].adapt, teacher_ppo=replace(usar_ppo, lr=1.5e-3)),
+        adapt=replace(presets["usar"].adapt,
+                      teacher_ppo=replace(usar_ppo, lr=1.5e-3, network=usar10_ppo.network)),
     )
     # Pacman (SPEC.md, the code's values where paper and code differ): 24 binary features,
     # a 64x64 MLP; batch 1000 = 10 envs x 100 steps, minibatch 100, 10 epochs.

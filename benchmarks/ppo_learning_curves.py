@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 def torch_curve(updates: int, seed: int) -> list:
     from benchmarks.peers.ppo_torch import run
 
-    return run("objects", updates=updates, seed=seed)["curve"]
+    return run("objects", updates=updates, seed=seed)["curve"]  # the preset's network
 
 
 def jax_curve(updates: int, seed: int) -> list:

@@ -57,6 +57,17 @@ def add_flop_rates(row: dict, peak: float) -> None:
     row["fraction_of_matmul_peak_executed"] = executed * steps / peak
 
 
+def network_config(network: str):
+    """The benchmark's network of a regime: `objects`, regime (b), is the USAR preset's
+    compact default (its hidden sizes included, so the benchmark follows the default);
+    `authors_cnn`, regime (a), the paper's CNN straight into the output layers."""
+    from artjax import config as C
+
+    if network == "objects":
+        return C.preset("usar").ppo.network
+    return C.NetworkConfig(kind=network, hidden=())
+
+
 def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
     """`seeds` seeds vmapped; with `devices` > 1 the seed axis is split over that many
     (host) devices, padded to a multiple of them; steps/s counts the real seeds only."""
@@ -70,7 +81,7 @@ def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
     from artjax.train import make_train
 
     cfg = C.preset("usar")
-    net = C.NetworkConfig(kind=network, hidden=(64, 64) if network == "objects" else ())
+    net = network_config(network)
     cfg = C.validate(replace(cfg, seeds=seeds, chunk_updates=1, ppo=replace(cfg.ppo, network=net)))
     env = envs.make("usar")
     trainer = make_train(env, cfg)
@@ -98,24 +109,23 @@ def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
             "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
             "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
                                                   executed=True),
-            "conv_algorithm": net.conv_algorithm,
+            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
             "flops_per_step_factor": 1.5 + 3 * cfg.ppo.num_epochs}
 
 
 def one_torch(network: str, updates: int) -> dict:
     import torch
 
-    from artjax import config as C
     from artjax.networks import count_flops
     from benchmarks.peers import ppo_torch
 
     torch.set_num_threads(2)
-    out = ppo_torch.run(network, updates=updates + 1)
-    net = C.NetworkConfig(kind=network, hidden=(64, 64) if network == "objects" else ())
+    net = network_config(network)
+    out = ppo_torch.run(network, updates=updates + 1, hidden=net.hidden)
     return {"impl": f"torch {torch.__version__}", "network": network, "seeds": 1,
             "steps_per_s": out["steps_per_s"], "first_update_s": None,
             "update_s": out["update_s"], "flops_forward": count_flops(net, (17, 17, 3), 7),
-            "flops_per_step_factor": 1 + 3 * 4}
+            "hidden": list(net.hidden), "flops_per_step_factor": 1 + 3 * 4}
 
 
 def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:

@@ -138,13 +138,21 @@ def _layout(row: dict) -> str:
     return f"{row.get('devices', 1)} device(s)"
 
 
+def network_label(row: dict) -> str:
+    """A PPO row's network: the compact `objects` MLP with its hidden sizes (rows from
+    before they were recorded ran the 64x64 one), or the authors' CNN."""
+    if row["network"] == "objects":
+        sizes = "x".join(str(h) for h in row.get("hidden", (64, 64)))
+        return f"`objects` MLP {sizes} (compact)"
+    return {"authors_cnn": "authors' CNN (paper)"}.get(row["network"], row["network"])
+
+
 def ppo_rows(part: dict) -> tuple[list[str], dict]:
     peak = part.get("matmul_peak")
     rows = []
     for r in part.get("rows", []):
         side = "torch" if r["impl"].startswith("torch") else "JAX"
-        label = {"objects": "`objects` MLP (compact)", "authors_cnn": "authors' CNN (paper)"}
-        rows.append([label.get(r["network"], r["network"]), f"{side} ({r['impl']})",
+        rows.append([network_label(r), f"{side} ({r['impl']})",
                      r["seeds"], r.get("devices", "-"), _f(r["steps_per_s"]),
                      _ratio(r.get("ratio_vs_torch")),
                      _f(100 * r["fraction_of_matmul_peak"], "{:.1f}%"),

@@ -1,10 +1,11 @@
 """A CleanRL-style PyTorch PPO on the NumPy USAR peer: the speed peer of ppo_throughput.py.
 
 Same settings and network as artjax's USAR preset: 64 envs x 128 steps = 8192 per update,
-4 epochs of 256-sample minibatches, separate actor and critic MLPs (64x64 tanh) on the
-same `objects` encoding (or the authors' CNN on the raw codes), masked logits, GAE, clipped
-surrogate, a KL penalty and the clipped squared value loss. Written for timing: it runs
-the full algorithm, but the learning curve is not its point.
+4 epochs of 256-sample minibatches, separate actor and critic tanh MLPs (`hidden`: the
+preset's sizes by default) on the same `objects` encoding (or the authors' CNN on the raw
+codes), masked logits, GAE, clipped surrogate, a KL penalty and the clipped squared value
+loss. Written for timing: it runs the full algorithm, but the learning curve is not its
+point.
 """
 
 from __future__ import annotations
@@ -33,9 +34,12 @@ def object_features(obs: np.ndarray) -> np.ndarray:
     return np.concatenate(feats, axis=1).astype(np.float32)
 
 
-def mlp(n_in: int, n_out: int) -> nn.Module:
-    return nn.Sequential(nn.Linear(n_in, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(),
-                         nn.Linear(64, n_out))
+def mlp(n_in: int, n_out: int, hidden: tuple[int, ...]) -> nn.Module:
+    layers, width = [], n_in
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.Tanh()]
+        width = h
+    return nn.Sequential(*layers, nn.Linear(width, n_out))
 
 
 def authors_cnn(n_out: int) -> nn.Module:
@@ -46,12 +50,12 @@ def authors_cnn(n_out: int) -> nn.Module:
 
 
 class Agent(nn.Module):
-    def __init__(self, network: str):
+    def __init__(self, network: str, hidden: tuple[int, ...]):
         super().__init__()
         self.network = network
         if network == "objects":
             n_in = 3 * 34 + 4
-            self.actor, self.critic = mlp(n_in, 7), mlp(n_in, 1)
+            self.actor, self.critic = mlp(n_in, 7, hidden), mlp(n_in, 1, hidden)
         else:
             self.actor, self.critic = authors_cnn(7), authors_cnn(1)
 
@@ -66,13 +70,19 @@ class Agent(nn.Module):
 
 
 def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: int = 128,
-        minibatch: int = 256, epochs: int = 4, seed: int = 0) -> dict:
-    """Train for `updates` PPO iterations; returns steps/s of the timed (all but first)."""
+        minibatch: int = 256, epochs: int = 4, seed: int = 0,
+        hidden: tuple[int, ...] | None = None) -> dict:
+    """Train for `updates` PPO iterations; returns steps/s of the timed (all but first).
+    `hidden`: the `objects` MLP's sizes (default: artjax's USAR preset's; the CNN has none)."""
+    if hidden is None:
+        from artjax.config import preset
+
+        hidden = preset("usar").ppo.network.hidden
     torch.manual_seed(seed)
     venv = make_vector(num_envs, seed=seed)
     obs, info = venv.reset(seed=seed)
     mask = info["action_mask"].astype(bool)
-    agent = Agent(network)
+    agent = Agent(network, tuple(hidden))
     opt = torch.optim.Adam(agent.parameters(), lr=2e-3, eps=1e-5)
     gamma, lam, clip, vf_clip, kl_coeff = 0.99, 0.8, 0.2, 10.0, 0.5
     times = []

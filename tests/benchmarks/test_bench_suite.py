@@ -36,7 +36,7 @@ def fake_suite() -> dict:
             "peak_rss_mb": 600} for net in ("objects", "authors_cnn")]
     ppo += [{"impl": "jax", "network": "objects", "seeds": 5, "devices": d, "steps_per_s": 1e5,
              "first_update_s": 5.0, "fraction_of_matmul_peak": 0.3, "ratio_vs_torch": 10.0 + d,
-             "peak_rss_mb": 700} for d in (1, 2)]
+             "peak_rss_mb": 700, "hidden": [32, 32]} for d in (1, 2)]
     ppo += [{"impl": "jax", "network": "authors_cnn", "seeds": 1, "devices": 1,
              "steps_per_s": 900, "first_update_s": 18.0, "fraction_of_matmul_peak": 0.35,
              "ratio_vs_torch": 0.9, "peak_rss_mb": 900}]
@@ -106,6 +106,9 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert "compact network, 5 seeds: >= 20x the torch peer | 12.00x" in targets
     assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
     assert "### Peak RSS" in body and "ART pipeline, usar (all its methods) | 1,000 MB" in body
+    # the compact network's sizes come from its rows (a row without them ran the 64x64 one)
+    assert "| `objects` MLP 32x32 (compact) | JAX (jax) | 5 |" in body
+    assert "| `objects` MLP 64x64 (compact) | torch (torch 2.13.0+cpu) | 1 |" in body
     loaded = fake_suite()
     loaded["machine"]["load_average_start"] = 3.0
     busy = rs.render(loaded).split("### Issue 9 targets", 1)[1].split("###", 1)[0]
