@@ -329,6 +329,28 @@ def make_batch(traj: Transition, last_value: jax.Array, cfg: PPOConfig,
     )
 
 
+PACKED_SHUFFLE_MAX_BITS = 13  # batches up to 2^13 = 8192 samples: one single-word sort
+
+
+def shuffled_indices(key: jax.Array, n: int) -> jax.Array:
+    """A random order of `range(n)` for an epoch's minibatches, by one sort.
+
+    Up to 8192 samples (b = ceil(log2 n) <= 13 bits of index), the sort is of n uint32
+    words holding 32 - b random bits above the sample's index: one operand, where an
+    argsort sorts (random word, index) pairs, which took 9% longer a whole PPO update on
+    USAR (batch 8192, one core; jax.random.permutation makes several rounds of such
+    sorts). The price is ties among fewer random bits: a sample shares its random bits
+    with another with probability about n / 2^(32-b) (1.6% of them at n = 8192, 0.02% at
+    1000), and a tied pair stays in batch order, next to each other, so mostly in one
+    minibatch. Larger batches take the argsort of 32-bit random words."""
+    bits = max(1, (n - 1).bit_length())
+    if bits > PACKED_SHUFFLE_MAX_BITS:
+        return jnp.argsort(jax.random.bits(key, (n,)))
+    words = jax.random.bits(key, (n,), jnp.uint32) >> bits << bits
+    words = words | jnp.arange(n, dtype=jnp.uint32)
+    return (jnp.sort(words) & jnp.uint32((1 << bits) - 1)).astype(jnp.int32)
+
+
 def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: PPOConfig,
                kl_coeff, entropy_coef, extra_loss: Callable | None = None):
     """`num_epochs` passes of shuffled minibatch SGD. Returns `(params, opt_state, metrics)`
@@ -346,10 +368,7 @@ def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: P
         return (params, opt_state), metrics
 
     def epoch(carry, k):
-        # argsort of 32-bit random keys: one sort, where jax.random.permutation makes
-        # several rounds (1.5 ms less per epoch of 8192 here); a tie (about 1% of epochs
-        # hold one) keeps its two samples in batch order.
-        perm = jnp.argsort(jax.random.bits(k, (n,)))
+        perm = shuffled_indices(k, n)
         shuffled = jax.tree.map(
             lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size, *x.shape[1:])),
             batch,

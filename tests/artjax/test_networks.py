@@ -29,6 +29,20 @@ def test_object_features_by_hand():
     g = np.asarray(object_features(env.observe(st.replace(rubble_present=jnp.array([False]))),
                                    (6, 8, 10)))
     assert g[:34].sum() == 0
+    # The network stores them as uint8 (exact: all 0 or 1) and reads them as float32.
+    cfg = C.NetworkConfig(kind="objects", hidden=(32, 32))
+    net = ActorCritic(cfg, env.num_actions)
+    obs = env.observe(st)[None]
+    params = net.init(jax.random.PRNGKey(0), obs)
+    stored = net.apply(params, obs, method=ActorCritic.features)
+    assert stored.dtype == jnp.uint8
+    np.testing.assert_array_equal(stored[0], f)
+    logits, value = net.apply(params, obs)
+    logits_f, value_f = net.apply(params, jnp.asarray(f)[None],
+                                  method=ActorCritic.from_features)
+    np.testing.assert_array_equal(logits, logits_f)
+    np.testing.assert_array_equal(value, value_f)
+    np.testing.assert_array_equal(value, net.apply(params, obs, method=ActorCritic.value))
 
 
 def test_masked_logits_give_zero_probability():

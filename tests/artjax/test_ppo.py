@@ -126,3 +126,28 @@ def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
     np.testing.assert_array_equal(np.asarray(end_mask),
                                   np.concatenate([carry[0][2], carry[1][2]]))
     assert traj.obs.shape[:2] == (steps, n)
+
+
+def test_shuffled_indices_are_permutations_with_uniform_positions():
+    for n in (1, 7, 1000, 8192, 9000):  # packed single-word sorts up to 8192, argsort above
+        perm = np.asarray(ppo.shuffled_indices(jax.random.PRNGKey(n), n))
+        assert perm.dtype == np.int32 and sorted(perm.tolist()) == list(range(n))
+    a = ppo.shuffled_indices(jax.random.PRNGKey(3), 8192)
+    assert np.array_equal(a, ppo.shuffled_indices(jax.random.PRNGKey(3), 8192))
+    assert not np.array_equal(a, ppo.shuffled_indices(jax.random.PRNGKey(4), 8192))
+    # where sample 0 and the last sample land, over many keys: uniform over the positions
+    # (a chi-square test on 8 bins; the critical value at p = 0.001 for 7 dof is 24.3)
+    n, draws = 1000, 4000
+    perms = jax.vmap(lambda k: ppo.shuffled_indices(k, n))(
+        jax.random.split(jax.random.PRNGKey(0), draws))
+    for sample in (0, n - 1):
+        where = np.argmax(np.asarray(perms) == sample, axis=1)
+        counts = np.bincount(where * 8 // n, minlength=8)
+        chi2 = ((counts - draws / 8) ** 2 / (draws / 8)).sum()
+        assert chi2 < 24.3, (sample, counts)
+    # two given samples share a 256-sample minibatch of 8192 about 255/8191 of the time
+    perms = jax.vmap(lambda k: ppo.shuffled_indices(k, 8192))(
+        jax.random.split(jax.random.PRNGKey(1), 2000))
+    where = np.argsort(np.asarray(perms), axis=1)[:, :2] // 256  # samples 0 and 1
+    share = np.mean(where[:, 0] == where[:, 1])
+    assert abs(share - 255 / 8191) < 4 * np.sqrt(0.03 * 0.97 / 2000), share
