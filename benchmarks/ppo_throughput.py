@@ -207,7 +207,7 @@ def main(argv=None):
         return json.loads(out.strip().splitlines()[-1])
 
     peak = sub("--one", "matmul")["flops_per_s"]
-    print(f"float32 matmul peak: {peak / 1e9:.1f} GFLOP/s")
+    print(f"float32 matmul peak: {peak / 1e9:.1f} GFLOP/s (read again after the rows)")
     rows = []
     for network in args.regimes.split(","):
         # (impl, seeds, devices): the 5 seeds vmapped on one device, split over 2 host
@@ -226,7 +226,7 @@ def main(argv=None):
         for impl, seeds, devices in plan:
             row = sub("--one", impl, "--network", network, "--seeds", str(seeds),
                       "--updates", str(updates), devices=devices)
-            add_flop_rates(row, peak)
+            add_flop_rates(row, peak)  # against the first reading, for the printout
             if impl == "torch":
                 base = row["steps_per_s"]
             row["ratio_vs_torch"] = row["steps_per_s"] / base if base else None
@@ -236,6 +236,14 @@ def main(argv=None):
                   f"{100 * row['fraction_of_matmul_peak']:.1f}% of matmul peak, "
                   f"first update {row['first_update_s'] or 0:.1f} s, "
                   f"peak RSS {row['peak_rss_mb']:.0f} MB", flush=True)
+    # The higher of two readings: one taken in a slow spell of a shared machine would
+    # overstate every row's share of the peak (suite.py does the same).
+    after = sub("--one", "matmul")["flops_per_s"]
+    peak = max(peak, after)
+    print(f"float32 matmul peak after the rows: {after / 1e9:.1f} GFLOP/s; "
+          f"{peak / 1e9:.1f} used in --json")
+    for row in rows:
+        add_flop_rates(row, peak)
     if args.json:
         args.json.write_text(json.dumps({"matmul_peak": peak, "rows": rows}, indent=1))
 

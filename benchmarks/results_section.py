@@ -138,6 +138,15 @@ def _layout(row: dict) -> str:
     return f"{row.get('devices', 1)} device(s)"
 
 
+def _readings(part: dict) -> str:
+    """The peak's readings before and after the rows, where the run took two."""
+    r = part.get("matmul_peak_readings")
+    if not r:
+        return ""
+    return (" (the higher of its readings before and after the rows, "
+            f"{' and '.join(f'{x / 1e9:.0f}' for x in r)})")
+
+
 def network_label(row: dict) -> str:
     """A PPO row's network: the compact `objects` MLP with its hidden sizes (rows from
     before they were recorded ran the 64x64 one), or the authors' CNN."""
@@ -171,7 +180,8 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
     lines = [f"Command: `{part.get('command', '')}`; SPEC.md's USAR settings (batch 8192 = 64 "
              f"envs x 128 steps, minibatch 256, 4 epochs); steps/s from the median of "
              f"{part.get('timed_updates', '?')} timed updates after the first (compiling) one; "
-             f"float32 matmul peak in this run **{_f(peak and peak / 1e9, '{:.0f}')} GFLOP/s**. "
+             f"float32 matmul peak in this run **{_f(peak and peak / 1e9, '{:.0f}')} GFLOP/s**"
+             f"{_readings(part)}. "
              "`of matmul peak`: the network's nominal FLOPs (convolutions counted as direct "
              "ones, the same for both sides) per second over that peak; `executed`: the "
              "products each side actually runs (the JAX side runs the CNN's 7x7x64 -> "

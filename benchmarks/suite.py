@@ -173,14 +173,16 @@ class Suite:
                                       devices, env=env, log=log)
             return json.loads(out.strip().splitlines()[-1])
 
-        peak = one("matmul", log="ppo_matmul.log")["flops_per_s"]
-        self.say(f"  float32 matmul peak {peak / 1e9:.0f} GFLOP/s")
+        # The peak is read before and after the rows and the higher kept: a reading taken
+        # in a slow spell of this shared machine (131 against 170-180 GFLOP/s in one run)
+        # would overstate every row's share of it.
+        peak_before = one("matmul", log="ppo_matmul.log")["flops_per_s"]
+        self.say(f"  float32 matmul peak {peak_before / 1e9:.0f} GFLOP/s")
         rows, base = [], {}
         for network, impl, seeds, devices in self.ppo_plan():
             row = one(impl, "--network", network, "--seeds", seeds, "--updates", updates,
                       devices=devices, log=f"ppo_{network}_{impl}_{seeds}s_{devices}d.log")
             row["network"] = network
-            add_flop_rates(row, peak)
             if impl == "torch":
                 base[network] = row["steps_per_s"]
             row["ratio_vs_torch"] = (row["steps_per_s"] / base[network]
@@ -188,9 +190,16 @@ class Suite:
             rows.append(row)
             self.say(f"  {network} {row['impl']} seeds {seeds} devices {devices}: "
                      f"{row['steps_per_s']:,.0f} steps/s ({row['ratio_vs_torch'] or 0:.2f}x torch)")
+        peak_after = one("matmul", log="ppo_matmul_after.log")["flops_per_s"]
+        peak = max(peak_before, peak_after)
+        self.say(f"  float32 matmul peak after the rows {peak_after / 1e9:.0f} GFLOP/s; "
+                 f"{peak / 1e9:.0f} used")
+        for row in rows:
+            add_flop_rates(row, peak)
         return {"command": "python benchmarks/ppo_throughput.py --one IMPL --network NET "
                            f"--seeds S --devices D --updates {updates} (one process per row)",
-                "timed_updates": updates, "matmul_peak": peak, "rows": rows}
+                "timed_updates": updates, "matmul_peak": peak,
+                "matmul_peak_readings": [peak_before, peak_after], "rows": rows}
 
     # --- the ART pipeline -----------------------------------------------------------------
     def art(self) -> dict:

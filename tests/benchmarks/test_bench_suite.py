@@ -65,7 +65,7 @@ def fake_suite() -> dict:
             "machine": idle,
             "parts": {"env": {"command": "env", "rows": env_rows},
                       "ppo": {"command": "ppo", "matmul_peak": 2.4e11, "timed_updates": 3,
-                              "rows": ppo},
+                              "matmul_peak_readings": [2.4e11, 2.1e11], "rows": ppo},
                       "art": {"command": "art", "envs": art},
                       "skiing": {"command": "ski", "header": "ALE Skiing", "rows": ski}},
             "errors": {}}
@@ -107,6 +107,8 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
     assert "### Peak RSS" in body and "ART pipeline, usar (all its methods) | 1,000 MB" in body
     # the compact network's sizes come from its rows (a row without them ran the 64x64 one)
+    assert ("**240 GFLOP/s** (the higher of its readings before and after the rows, "
+            "240 and 210)") in body
     assert "| `objects` MLP 32x32 (compact) | JAX (jax) | 5 |" in body
     assert "| `objects` MLP 64x64 (compact) | torch (torch 2.13.0+cpu) | 1 |" in body
     loaded = fake_suite()
