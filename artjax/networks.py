@@ -168,6 +168,7 @@ class Tower(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         cfg = self.cfg
         act = nn.tanh if cfg.activation == "tanh" else nn.relu
+        x = x.astype(jnp.float32)  # the `objects` features come stored as uint8
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
@@ -209,13 +210,15 @@ def object_features(obs: jax.Array, codes: tuple[int, ...],
     return jnp.concatenate(feats, axis=-1)
 
 
-def encode_observation(obs: jax.Array, cfg: NetworkConfig, obs_rank: int) -> jax.Array:
+def encode_observation(obs: jax.Array, cfg: NetworkConfig, obs_rank: int,
+                       objects_dtype: jnp.dtype = jnp.float32) -> jax.Array:
     """Float features of an observation: raw codes as floats, or, for grid observations
     with `one_hot`, each channel one-hot (object, colour, state). One-hot matters: with the
     raw state channel the agent's direction is a magnitude at a position-dependent input,
-    which a small MLP decodes poorly."""
+    which a small MLP decodes poorly. The `objects` encoding (all 0 or 1) comes in
+    `objects_dtype`."""
     if cfg.kind == "objects" and obs_rank == 3:
-        return object_features(obs, cfg.object_codes)
+        return object_features(obs, cfg.object_codes, objects_dtype)
     if cfg.one_hot and obs_rank == 3:
         codes = obs.astype(jnp.int32)
         return jnp.concatenate(
@@ -255,14 +258,11 @@ class ActorCritic(nn.Module):
         observation and shared: for the `objects` kind the encoding costs about as much as
         the dense layers, and PPO's update reuses it over all its epochs. The `objects`
         features (all 0 or 1) come as uint8, a quarter of the bytes each epoch's shuffle
-        gathers (3% off a USAR update on one core); `from_features` reads them as float32."""
-        if self.cfg.kind == "objects" and self.obs_rank == 3:
-            return object_features(obs, self.cfg.object_codes, jnp.uint8)
-        return encode_observation(obs, self.cfg, self.obs_rank)
+        gathers (3% off a USAR update on one core); the towers read them as float32."""
+        return encode_observation(obs, self.cfg, self.obs_rank, objects_dtype=jnp.uint8)
 
     def from_features(self, x: jax.Array, mask: jax.Array | None = None):
         """`(logits, value)` from `features(obs)`."""
-        x = x.astype(jnp.float32)
         logits = self.actor(x)
         if mask is not None:
             logits = jnp.where(mask, logits, MASKED_LOGIT)
@@ -270,7 +270,7 @@ class ActorCritic(nn.Module):
 
     def value(self, obs: jax.Array) -> jax.Array:
         """The critic alone (e.g. to bootstrap from a truncated episode's last observation)."""
-        return self.critic(self.features(obs).astype(jnp.float32))[..., 0]
+        return self.critic(self.features(obs))[..., 0]
 
 
 def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int,

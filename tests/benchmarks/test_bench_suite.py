@@ -106,9 +106,10 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert "compact network, 5 seeds: >= 20x the torch peer | 12.00x" in targets
     assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
     assert "### Peak RSS" in body and "ART pipeline, usar (all its methods) | 1,000 MB" in body
-    # the compact network's sizes come from its rows (a row without them ran the 64x64 one)
+    # the peak's two readings are named
     assert ("**240 GFLOP/s** (the higher of its readings before and after the rows, "
             "240 and 210)") in body
+    # the compact network's sizes come from its rows (a row without them ran the 64x64 one)
     assert "| `objects` MLP 32x32 (compact) | JAX (jax) | 5 |" in body
     assert "| `objects` MLP 64x64 (compact) | torch (torch 2.13.0+cpu) | 1 |" in body
     loaded = fake_suite()
