@@ -139,7 +139,7 @@ class DistillReward(NoAdvice):
         mask = jax.vmap(env.action_mask, in_axes=(0, None))(st, env_params)
 
         def policy(o, m):
-            return self.teacher.network.apply(self.teacher.params, o, m)
+            return self.teacher.network.apply(self.teacher.params, o, m)[0]
 
         _, traj = ppo.rollout(env, env_params, policy, self._value, st, obs, mask, k_roll,
                               max(1, -(-d.samples // n)))

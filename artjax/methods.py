@@ -173,16 +173,13 @@ class ART(FixedTeacher):
         logits, _ = self.teacher.network.apply(mstate.params, obs, mask)
         return logits
 
-    def _teacher_fns(self, params):
+    def _teacher_policy(self, params):
         net = self.teacher.network
 
         def policy(obs, mask):
-            return net.apply(params, obs, mask)
+            return net.apply(params, obs, mask)[0]
 
-        def value_fn(obs):
-            return net.apply(params, obs, method=ActorCritic.value)
-
-        return policy, value_fn
+        return policy
 
     def init(self, key, env_params) -> ARTState:
         """Collect D_T with the teacher in its own task and fit M on it (eq. 2); set up the
@@ -192,7 +189,7 @@ class ART(FixedTeacher):
         env = self.env
         k_dt, k_m, k_fit, k_env, k_e, k_run, k_efit = jax.random.split(key, 7)
         params = self.teacher.params
-        policy, value_fn = self._teacher_fns(params)
+        policy = self._teacher_policy(params)
 
         def reset(k, p, n):
             obs, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k, n), p)
@@ -203,7 +200,7 @@ class ART(FixedTeacher):
         n = tc.num_envs
         obs, st, mask = reset(k_dt_reset, self.source_params, n)
         length = max(1, -(-rm.teacher_steps // n))
-        _, traj = ppo.rollout(env, self.source_params, policy, value_fn, st, obs, mask,
+        _, traj = ppo.rollout(env, self.source_params, policy, None, st, obs, mask,
                               k_dt_roll, length)
         d_t = reward_model.Samples(
             obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),

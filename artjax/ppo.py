@@ -67,7 +67,7 @@ class _Acted(NamedTuple):
     action: jax.Array
     log_prob: jax.Array
     logits: jax.Array
-    value: jax.Array
+    value: jax.Array | None  # the policy's own value, where it returns one
     advised: jax.Array
 
 
@@ -87,7 +87,14 @@ def rollout(
 ):
     """Collect `length` steps from a batch of envs: `((env_state, obs, mask), transitions)`.
 
-    `policy(obs, mask) -> (logits, value)` and `value_fn(obs) -> value` act on a batch.
+    `policy(obs, mask) -> logits` and `value_fn(obs) -> value` act on a batch; `value_fn`
+    None leaves the transitions' `value` and `bootstrap_value` at 0 (a rollout that only
+    collects data). The critic is not needed to act, so by default it runs after the loop
+    (`_add_values`), over the collected observations in minibatch-sized blocks; a policy
+    whose critic costs little beside an encoding both towers share (the `objects` MLP,
+    where encoding the grid is most of the work) may return `(logits, value)` instead,
+    and its values are kept. V(final_obs) always runs after the loop, on the truncated
+    episodes' true last observations only.
     `action_fn(key, obs, mask, logits, sampled, step) -> (action, log_prob, advised)` may
     replace the sampled action (advice; `step` is the index of the step in the rollout); by
     default the student's own sample and its log-probability.
@@ -105,7 +112,7 @@ def rollout(
     if pipelined and num_envs >= 2:
         return _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask,
                                   key, length, action_fn, reward_fn)
-    act, record = _step_parts(policy, value_fn, action_fn, reward_fn)
+    act, record = _step_parts(policy, action_fn, reward_fn)
 
     def one_step(carry, xs):
         k, step = xs
@@ -116,19 +123,69 @@ def rollout(
         )
         return record(acted, out)
 
-    carry, traj = jax.lax.scan(
+    carry, (traj, final_obs) = jax.lax.scan(
         one_step, (env_state, obs, mask), (jax.random.split(key, length), jnp.arange(length))
     )
-    return carry, traj
+    return carry, _add_values(traj, final_obs, value_fn, _returns_values(policy, obs, mask))
 
 
-def _step_parts(policy, value_fn, action_fn, reward_fn):
+def _returns_values(policy, obs, mask) -> bool:
+    """Whether `policy` returns `(logits, value)` rather than logits (traced, not run)."""
+    return isinstance(jax.eval_shape(policy, obs, mask), tuple)
+
+
+VALUE_BLOCK = 256  # observations per critic call after a rollout (a PPO minibatch)
+
+
+def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | None,
+                has_values: bool = False):
+    """`traj` with `value` = V(obs) (unless `has_values`: the policy's own, kept) and
+    `bootstrap_value` = V(final_obs) where truncated.
+
+    V(obs) runs in blocks of about `VALUE_BLOCK` observations (whole rollout steps), so
+    the critic's products have a minibatch's rows instead of the env batch's (64 for USAR,
+    where the authors' CNN ran its rollout's critic at about two thirds of its update's
+    speed per sample). V(final_obs) is needed only where an episode was truncated (a few
+    per rollout: USAR truncates at 500 steps, its rollouts are 128 long): those entries
+    are gathered, truncated ones first, and the critic runs on `num_envs` of them at a
+    time for as many blocks as there are truncations (`lax.while_loop`, usually one);
+    computing it on every step's `final_obs` was a third of the rollout's network work."""
+    if value_fn is None:
+        return traj
+    length, n = traj.reward.shape
+    if has_values:
+        value = traj.value
+    else:
+        per_block = max(1, min(length, VALUE_BLOCK // n))
+        value = jax.lax.map(value_fn, traj.obs, batch_size=per_block)
+    flat_obs = final_obs.reshape((length * n, *final_obs.shape[2:]))
+    flat = traj.truncated.reshape(-1)
+    count = jnp.sum(flat, dtype=jnp.int32)
+    order = jnp.nonzero(flat, size=flat.shape[0], fill_value=0)[0]
+
+    def block(carry):
+        i, boot = carry
+        at = jax.lax.dynamic_slice_in_dim(order, i * n, n)
+        real = i * n + jnp.arange(n) < count
+        v = value_fn(flat_obs[at])
+        return i + 1, boot.at[at].add(jnp.where(real, v, 0.0))  # real entries are distinct
+
+    _, boot = jax.lax.while_loop(
+        lambda c: c[0] * n < count, block, (jnp.int32(0), jnp.zeros(flat.shape, jnp.float32))
+    )
+    return traj._replace(value=value.astype(jnp.float32),
+                         bootstrap_value=boot.reshape(length, n))
+
+
+def _step_parts(policy, action_fn, reward_fn):
     """`act(key, step, obs, mask) -> (_Acted, env key)` and `record(acted, env outputs) ->
-    ((env_state, next_obs, next_mask), Transition)`: a rollout step around the env step."""
+    ((env_state, next_obs, next_mask), (Transition, final_obs))`: a rollout step around
+    the env step; the transition's values are filled in after the loop (`_add_values`)."""
 
     def act(k, step, obs, mask):
         k_act, k_env, k_adv = jax.random.split(k, 3)
-        logits, value = policy(obs, mask)
+        out = policy(obs, mask)
+        logits, value = out if isinstance(out, tuple) else (out, None)
         sampled = jax.random.categorical(k_act, logits)
         logp_all = jax.nn.log_softmax(logits)
         if action_fn is None:
@@ -141,18 +198,19 @@ def _step_parts(policy, value_fn, action_fn, reward_fn):
 
     def record(acted: _Acted, out):
         next_obs, env_state, reward, term, trunc, info = out
-        bootstrap = jnp.where(trunc, value_fn(info["final_obs"]), 0.0)
+        zeros = jnp.zeros(trunc.shape, jnp.float32)
         if reward_fn is not None:
             info = {**info, "terminated": term, "truncated": trunc}
             reward = reward_fn(reward, acted.obs, acted.action, next_obs, info)
         tr = Transition(
             obs=acted.obs, mask=acted.mask, action=acted.action, log_prob=acted.log_prob,
-            logits=acted.logits, value=acted.value, reward=reward, terminated=term,
-            truncated=trunc, bootstrap_value=bootstrap, episode_done=info["episode_done"],
+            logits=acted.logits, value=zeros if acted.value is None else acted.value,
+            reward=reward, terminated=term,
+            truncated=trunc, bootstrap_value=zeros, episode_done=info["episode_done"],
             episode_return=info["episode_return"], episode_length=info["episode_length"],
             advised=acted.advised,
         )
-        return (env_state, next_obs, info["action_mask"]), tr
+        return (env_state, next_obs, info["action_mask"]), (tr, info["final_obs"])
 
     return act, record
 
@@ -172,7 +230,7 @@ def _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask, 
     """
     n = obs.shape[0]
     n_a = first_half(n)  # Skiing gives each half its own emulator workers
-    act, record = _step_parts(policy, value_fn, action_fn, reward_fn)
+    act, record = _step_parts(policy, action_fn, reward_fn)
     begin_v = jax.vmap(env.step_begin, in_axes=(0, 0, 0, None))
     finish_v = jax.vmap(env.step_finish, in_axes=(0, None, None))
 
@@ -220,9 +278,10 @@ def _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask, 
         return jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), tr, last)
 
     tr_a, tr_b = join_time(tr_a, last_a), join_time(tr_b, last_b)
-    traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), tr_a, tr_b)
+    traj, final_obs = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), tr_a, tr_b)
     state = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), st_a, st_b)
-    return (state, jnp.concatenate([obs_a, obs_b]), jnp.concatenate([mask_a, mask_b])), traj
+    carry = (state, jnp.concatenate([obs_a, obs_b]), jnp.concatenate([mask_a, mask_b]))
+    return carry, _add_values(traj, final_obs, value_fn, _returns_values(policy, obs, mask))
 
 
 def gae(
@@ -390,8 +449,9 @@ def iteration(env, env_params, network, optimizer, cfg: PPOConfig, learner, env_
     `env_steps` (the learner's steps so far) reads the entropy schedule. Returns
     `(learner, traj, last_obs, metrics)`; metrics are `ppo_update`'s plus `entropy_coef`."""
 
-    def policy(obs, mask):
-        return network.apply(learner.params, obs, mask)
+    def policy(obs, mask):  # the `objects` MLP's critic is cheap beside its shared encoding
+        logits, value = network.apply(learner.params, obs, mask)
+        return (logits, value) if network.compact_features else logits
 
     def value_fn(obs):
         return network.apply(learner.params, obs, method=ActorCritic.value)

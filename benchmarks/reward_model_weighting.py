@@ -25,21 +25,17 @@ sys.path.insert(0, str(ROOT))
 
 def collect(env, params, teacher, key, steps, num_envs=64):
     from artjax import ppo, reward_model
-    from artjax.networks import ActorCritic
 
     net = teacher.network
 
     def policy(obs, mask):
-        return net.apply(teacher.params, obs, mask)
-
-    def value_fn(obs):
-        return net.apply(teacher.params, obs, method=ActorCritic.value)
+        return net.apply(teacher.params, obs, mask)[0]
 
     k_reset, k_roll = jax.random.split(key)
     obs, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), params)
     mask = jax.vmap(env.action_mask, in_axes=(0, None))(st, params)
     _, traj = jax.jit(
-        lambda st, obs, mask, k: ppo.rollout(env, params, policy, value_fn, st, obs, mask, k,
+        lambda st, obs, mask, k: ppo.rollout(env, params, policy, None, st, obs, mask, k,
                                              steps // num_envs)
     )(st, obs, mask, k_roll)
     return reward_model.Samples(obs=traj.obs.reshape((-1, *traj.obs.shape[2:])),

@@ -90,14 +90,11 @@ def make_rollout(env, params, num_seeds: int, num_envs: int, num_steps: int,
 
     def play_seed(key, obs, state, weights):
         def policy(o, mask):
-            return mlp(weights, o), jnp.zeros(o.shape[0], jnp.float32)
-
-        def value_fn(o):
-            return jnp.zeros(o.shape[0], jnp.float32)
+            return mlp(weights, o)
 
         mask = jnp.ones((num_envs, env.num_actions), bool)
         (state, obs, _), traj = ppo.rollout(
-            env, params, policy, value_fn, state, obs, mask, key, num_steps,
+            env, params, policy, None, state, obs, mask, key, num_steps,
             pipelined=pipelined,
         )
         return (obs, state), (traj.action.T, traj.episode_done.T)

@@ -137,12 +137,9 @@ def test_distill_reward_is_potential_based_along_episodes():
     assert float(mstate.scale) > 0
 
     def policy(obs, mask):
-        return trainer.network.apply(state.params, obs, mask)
+        return trainer.network.apply(state.params, obs, mask)[0]
 
-    def value_fn(obs):
-        return jnp.zeros(obs.shape[0])
-
-    args = (env, params, policy, value_fn, state.env_state, state.obs, state.mask,
+    args = (env, params, policy, None, state.env_state, state.obs, state.mask,
             jax.random.PRNGKey(2), 200)
     _, plain = ppo.rollout(*args)
     _, shaped = ppo.rollout(*args, reward_fn=method.student_reward_fn(mstate))

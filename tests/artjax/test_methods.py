@@ -196,8 +196,8 @@ def test_with_exact_error_model_the_teacher_sees_the_target_reward(teacher_dirs)
 
     exact = ExactError(env, cfg, teacher, env.task("source"))
     mstate = art.init(jax.random.PRNGKey(0), target)
-    policy, value_fn = exact._teacher_fns(mstate.params)
-    args = (env, target, policy, value_fn, mstate.env_state, mstate.obs, mstate.mask,
+    policy = exact._teacher_policy(mstate.params)
+    args = (env, target, policy, None, mstate.env_state, mstate.obs, mstate.mask,
             jax.random.PRNGKey(1), 400)
     _, true_traj = ppo.rollout(*args)
     _, model_traj = ppo.rollout(*args, reward_fn=exact.reward_fn(mstate))

@@ -63,7 +63,7 @@ def test_masked_actions_are_never_sampled():
     net = trainer.network
 
     def policy(obs, mask):
-        return net.apply(state.params, obs, mask)
+        return net.apply(state.params, obs, mask)[0]
 
     def value_fn(obs):
         return net.apply(state.params, obs, method=type(net).value)
@@ -75,6 +75,55 @@ def test_masked_actions_are_never_sampled():
     assert np.asarray(traj.mask)[..., 5].any(), "some states face rubble"
     probs = jax.nn.softmax(traj.logits)
     assert float(jnp.max(jnp.where(traj.mask, 0.0, probs))) == 0.0
+
+
+def test_rollout_values_equal_the_critic_on_each_step():
+    # The critic runs after the loop (blocks of steps; V(final_obs) on truncated entries
+    # only, `num_envs` at a time): the same values as evaluating it step by step. With a
+    # 4-step time limit every env truncates several times in 30 steps, so the truncated
+    # entries take several blocks of the while loop.
+    env = envs.make("usar")
+    n, steps = 6, 30
+    p = env.default_params.replace(max_steps=jnp.int32(4))
+    cfg = C.preset("usar")
+    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=n, rollout_length=steps,
+                                   network=C.NetworkConfig(kind="mlp", hidden=(16,))))
+    trainer = make_train(env, cfg)
+    state = trainer.init(jax.random.PRNGKey(5))
+    net = trainer.network
+
+    def policy(obs, mask):
+        return net.apply(state.params, obs, mask)[0]
+
+    def value_fn(obs):
+        return net.apply(state.params, obs, method=type(net).value)
+
+    traj = jax.jit(lambda s: ppo.rollout(
+        env, p, policy, value_fn, s.env_state, s.obs, s.mask, s.key, steps))(state)[1]
+    assert int(traj.truncated.sum()) > 2 * n  # more truncations than one block holds
+
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    st, obs, mask = state.env_state, state.obs, state.mask
+    values, boot, actions = [], [], []
+    for k in jax.random.split(state.key, steps):
+        k_act, k_env, _ = jax.random.split(k, 3)
+        a = jax.random.categorical(k_act, policy(obs, mask))
+        values.append(value_fn(obs))
+        obs, st, _, _, trunc, info = step(jax.random.split(k_env, n), st, a, p)
+        boot.append(jnp.where(trunc, value_fn(info["final_obs"]), 0.0))
+        actions.append(a)
+        mask = info["action_mask"]
+    np.testing.assert_array_equal(np.asarray(traj.action), np.stack(actions))
+    np.testing.assert_allclose(traj.value, np.stack(values), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(traj.bootstrap_value, np.stack(boot), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(traj.bootstrap_value).min()) == 0.0  # untruncated entries
+    assert float(jnp.abs(jnp.where(traj.truncated, traj.bootstrap_value, 0)).max()) > 0
+
+    # without a value_fn the rollout only collects: values stay 0
+    bare = jax.jit(lambda s: ppo.rollout(
+        env, p, policy, None, s.env_state, s.obs, s.mask, s.key, steps))(state)[1]
+    np.testing.assert_array_equal(np.asarray(bare.action), np.stack(actions))
+    assert float(jnp.abs(bare.value).max()) == 0.0 == float(jnp.abs(bare.bootstrap_value).max())
 
 
 def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
@@ -91,7 +140,7 @@ def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
     net, p = trainer.network, env.default_params
 
     def policy(obs, mask):
-        return net.apply(state.params, obs, mask)
+        return net.apply(state.params, obs, mask)[0]
 
     def value_fn(obs):
         return net.apply(state.params, obs, method=type(net).value)
@@ -114,7 +163,7 @@ def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
         for h, (lo, hi) in enumerate(halves):
             st, obs, mask = carry[h]
             k_act, k_env, _ = jax.random.split(keys[t, h], 3)
-            logits, _ = policy(obs, mask)
+            logits = policy(obs, mask)
             a = jax.random.categorical(k_act, logits)
             obs2, st2, r, _, _, info = step(jax.random.split(k_env, hi - lo), st, a, p)
             actions[t, lo:hi], rewards[t, lo:hi] = a, r

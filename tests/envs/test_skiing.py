@@ -547,7 +547,7 @@ def test_pipelined_rollout_overlaps_the_halves_in_order(env):
     pool = env.pool
 
     def policy(obs, mask):
-        return jnp.zeros(obs.shape[:1] + (3,)), jnp.zeros(obs.shape[:1])
+        return jnp.zeros(obs.shape[:1] + (3,))
 
     def value_fn(obs):
         return jnp.zeros(obs.shape[:1])
@@ -591,7 +591,7 @@ def test_pipelined_rollout_same_key_same_trajectories(env):
 
     def policy(obs, mask):
         logits = jnp.stack([obs[:, 4], -obs[:, 4], obs[:, 1]], axis=1) * 3.0
-        return logits, jnp.zeros(obs.shape[:1])
+        return logits
 
     def value_fn(obs):
         return jnp.zeros(obs.shape[:1])
