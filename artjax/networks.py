@@ -18,9 +18,9 @@ from artjax.config import NetworkConfig
 MASKED_LOGIT = -1e9  # finite, so masked entries give exact zeros in softmax and entropy
 
 
-def _dense(features: int, scale: float = 1.0) -> nn.Dense:
+def _dense(features: int, scale: float = 1.0, name: str | None = None) -> nn.Dense:
     return nn.Dense(
-        features,
+        features, name=name,
         kernel_init=nn.initializers.variance_scaling(scale, "fan_avg", "truncated_normal"),
     )
 
@@ -47,6 +47,7 @@ class Conv2x2(nn.Module):
 
     features: int
     algorithm: str = "im2col"
+    blocks: bool = False  # Winograd only: the output in its block layout (`BlockDense`)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -54,7 +55,8 @@ class Conv2x2(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (2, 2, c, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         if self.algorithm == "winograd":
-            return winograd.conv2x2(x, kernel) + bias
+            conv = winograd.conv2x2_blocks if self.blocks else winograd.conv2x2
+            return conv(x, kernel) + bias
         if self.algorithm != "im2col":
             raise ValueError(f"Conv2x2 algorithm {self.algorithm!r}: use 'im2col' or 'winograd'")
         patches = jnp.concatenate(
@@ -93,6 +95,29 @@ def _max_first_bwd(res, dy):
 max_first.defvjp(_max_first_fwd, _max_first_bwd)
 
 
+@jax.custom_vjp
+def patch_product(patches: jax.Array, kernel: jax.Array) -> jax.Array:
+    """`patches @ kernel` for 2-D im2col patches (rows, K) and kernel (K, N), whose
+    kernel gradient is taken as `patches^T g`, shaped (K, N). Autodiff of the plain
+    product under `vmap` (how every run calls the network: over seeds) gave XLA:CPU the
+    (N, K) product `g^T patches` instead, which for the authors' CNN's first layer
+    (65,536 rows, K = 12, N = 32) ran 2x slower on one core (3.5-3.7 ms against
+    1.7-1.9 ms in isolation; 6-7% of a PPO update)."""
+    return patches @ kernel
+
+
+def _patch_product_fwd(patches, kernel):
+    return patches @ kernel, (patches, kernel)
+
+
+def _patch_product_bwd(res, g):
+    patches, kernel = res
+    return g @ kernel.T, patches.T @ g
+
+
+patch_product.defvjp(_patch_product_fwd, _patch_product_bwd)
+
+
 class Conv2x2ReLUPool(nn.Module):
     """A 2x2 convolution, ReLU and 2x2 stride-2 max-pool in one: the authors' CNN's first
     layer, with the parameters of `Conv2x2` (`kernel` (2, 2, C, out), `bias`) and the value
@@ -129,9 +154,39 @@ class Conv2x2ReLUPool(nn.Module):
             for i in (0, 1) for j in (0, 1)
         ]
         patches = jnp.stack(offsets).reshape(-1, 4 * c)
-        out = (patches @ kernel.reshape(4 * c, self.features)).reshape(4, -1, self.features)
+        out = patch_product(patches, kernel.reshape(4 * c, self.features))
+        out = out.reshape(4, -1, self.features)
         out = nn.relu(max_first(out) + bias)
         return out.reshape(*lead, h2, w2, self.features)
+
+
+class BlockDense(nn.Module):
+    """The flatten of a convolution's (..., H, W, O) output and a dense layer on it, read
+    from the output in Winograd's block layout (`winograd.conv2x2_blocks`: (m, m, ...,
+    th, tw, O), pixel (t m + a, u m + b) at [a, b, ..., t, u]) without putting the blocks
+    back in place. Same parameters as `nn.Dense` on the flattened (H, W, O) output
+    (`kernel` (H W O, features), `bias`), the same initialisation and value: the kernel's
+    rows are permuted to the block order (a gather of the parameters, not of the
+    activations) and the product is taken per block position, m^2 batched products whose
+    sum is the layer (so the gradient reaches the convolution in block layout too)."""
+
+    features: int
+    scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        ma, mb, *lead, th, tw, o = x.shape
+        kernel = self.param(
+            "kernel",
+            nn.initializers.variance_scaling(self.scale, "fan_avg", "truncated_normal"),
+            (th * ma * tw * mb * o, self.features),
+        )
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        per_block = kernel.reshape(th, ma, tw, mb, o, self.features).transpose(1, 3, 0, 2, 4, 5)
+        per_block = per_block.reshape(ma * mb, th * tw * o, self.features)
+        rows = x.reshape(ma * mb, -1, th * tw * o)
+        y = jax.lax.dot_general(rows, per_block, (((2,), (1,)), ((0,), (0,)))).sum(axis=0)
+        return y.reshape(*lead, self.features) + bias
 
 
 def pooled_layer(cfg: NetworkConfig, index: int) -> bool:
@@ -169,20 +224,32 @@ class Tower(nn.Module):
         cfg = self.cfg
         act = nn.tanh if cfg.activation == "tanh" else nn.relu
         x = x.astype(jnp.float32)  # the `objects` features come stored as uint8
+        in_blocks = False
         if cfg.kind in ("cnn", "authors_cnn"):
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
                 if pooled_layer(cfg, i):
                     x = Conv2x2ReLUPool(c, name=f"Conv_{i}")(x)
                     continue
-                x = Conv2x2(c, conv_algorithm(cfg, x.shape), name=f"Conv_{i}")(x)
-                x = nn.relu(x)
-            x = x.reshape((*x.shape[:-3], -1))
+                algorithm = conv_algorithm(cfg, x.shape)
+                # the last convolution by Winograd hands its blocks to the dense layer
+                in_blocks = (i == len(channels) - 1 and algorithm == "winograd"
+                             and winograd.divides_output(x.shape))
+                x = nn.relu(Conv2x2(c, algorithm, blocks=in_blocks, name=f"Conv_{i}")(x))
+            if not in_blocks:
+                x = x.reshape((*x.shape[:-3], -1))
         elif cfg.kind != "objects":
             x = x.reshape((*x.shape[: x.ndim - self.obs_rank], -1))
-        for h in cfg.hidden:
-            x = act(_dense(h)(x))
-        return _dense(self.out, self.out_scale)(x)
+        sizes = [*cfg.hidden, self.out]
+        for i, h in enumerate(sizes):
+            scale = self.out_scale if i == len(sizes) - 1 else 1.0
+            if i == 0 and in_blocks:
+                x = BlockDense(h, scale, name="Dense_0")(x)
+            else:
+                x = _dense(h, scale, name=f"Dense_{i}")(x)
+            if i < len(sizes) - 1:
+                x = act(x)
+        return x
 
 
 NUM_COLOURS, NUM_STATES = 6, 4  # MiniGrid colours; states (door state, agent direction)

@@ -111,7 +111,33 @@ def conv2x2(x: jax.Array, kernel: jax.Array, m: int = DEFAULT_TILE) -> jax.Array
     return _forward(x, kernel, m)[0]
 
 
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv2x2_blocks(x: jax.Array, kernel: jax.Array, m: int = DEFAULT_TILE) -> jax.Array:
+    """`conv2x2` with the output left in the algorithm's block layout, (m, m, *lead, th,
+    tw, O): `blocks[a, b, ..., t, u, :]` is output pixel (t m + a, u m + b), for inputs
+    whose output m divides (`divides_output`). Putting the blocks back in place is a
+    transpose of the layer's whole output (forward) and of its gradient (backward),
+    which XLA:CPU ran at a fraction of memory speed; a consumer that reads the blocks as
+    they are (`networks.BlockDense`: the flatten and first dense layer after the
+    authors' CNN) skips both."""
+    return _forward_whole_blocks(x, kernel, m)[0]
+
+
+def _forward_whole_blocks(x, kernel, m):
+    if not divides_output(x.shape, m):
+        raise ValueError(f"conv2x2_blocks: an input shaped {x.shape} gives an output that "
+                         f"{m} x {m} blocks do not tile; use conv2x2")
+    return _forward_blocks(x, kernel, m)
+
+
 def _forward(x, kernel, m):
+    *lead, h, w, _ = x.shape
+    th, tw = _grid(h, w, m)
+    y, res = _forward_blocks(x, kernel, m)
+    return _untile(y, lead, th, tw, h - 1, w - 1), res
+
+
+def _forward_blocks(x, kernel, m):
     if m not in _MATRICES:
         raise ValueError(f"Winograd tile m={m}: known tiles are {TILES}")
     at, _, _ = _MATRICES[m]
@@ -124,14 +150,12 @@ def _forward(x, kernel, m):
     half = [_lincomb(at[a], [prod[i] for i in range(n)]) for a in range(m)]
     y = jnp.stack([jnp.stack([_lincomb(at[b], [r[j] for j in range(n)]) for b in range(m)])
                    for r in half])
-    return _untile(y, lead, th, tw, h - 1, w - 1), (v, u, x.shape)
+    return y, (v, u, x.shape)
 
 
 def _backward(m, residuals, dy):
-    v, u, x_shape = residuals
-    at, g, bt = _MATRICES[m]
-    n = m + 1
-    *lead, h, w, c = x_shape
+    _, _, x_shape = residuals
+    *lead, h, w, _ = x_shape
     o = dy.shape[-1]
     th, tw = _grid(h, w, m)
     k = len(lead)
@@ -139,6 +163,17 @@ def _backward(m, residuals, dy):
     blocks = jnp.pad(dy, [(0, 0)] * k + [(0, th * m - (h - 1)), (0, tw * m - (w - 1)), (0, 0)])
     blocks = blocks.reshape(*lead, th, m, tw, m, o).transpose(
         [k + 1, k + 3, *range(k), k, k + 2, k + 4])
+    return _backward_blocks(m, residuals, blocks)
+
+
+def _backward_blocks(m, residuals, blocks):
+    v, u, x_shape = residuals
+    at, g, bt = _MATRICES[m]
+    n = m + 1
+    *lead, h, w, c = x_shape
+    o = blocks.shape[-1]
+    th, tw = _grid(h, w, m)
+    k = len(lead)
     # the output transform's adjoint: AT^T dY AT in every tile
     rows = [_lincomb(at[:, i], [blocks[a] for a in range(m)]) for i in range(n)]
     dprod = jnp.stack([jnp.stack([_lincomb(at[:, j], [r[b] for b in range(m)]) for j in range(n)])
@@ -173,6 +208,7 @@ def _backward(m, residuals, dy):
 
 
 conv2x2.defvjp(_forward, _backward)
+conv2x2_blocks.defvjp(_forward_whole_blocks, _backward_blocks)
 
 
 def divides_output(shape: tuple[int, ...], m: int = DEFAULT_TILE) -> bool:

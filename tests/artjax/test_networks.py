@@ -186,24 +186,91 @@ def test_conv_algorithms_give_the_same_network():
     from artjax.networks import ActorCritic, conv_algorithm
 
     obs = jax.random.randint(jax.random.PRNGKey(1), (4, 17, 17, 3), 0, 11).astype(jnp.uint8)
-    nets = {a: ActorCritic(C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm=a), 7)
-            for a in ("im2col", "winograd", "auto")}
-    params = nets["im2col"].init(jax.random.PRNGKey(0), obs[:1])
+    for hidden in ((), (16,)):  # Winograd's blocks read by the output layer, or a hidden one
+        nets = {a: ActorCritic(C.NetworkConfig(kind="authors_cnn", hidden=hidden,
+                                               conv_algorithm=a), 7)
+                for a in ("im2col", "winograd", "auto")}
+        params = nets["im2col"].init(jax.random.PRNGKey(0), obs[:1])
 
-    def loss(p, net):
-        logits, v = net.apply(p, obs)
-        return jnp.sum(jax.nn.log_softmax(logits)[:, 0]) + jnp.sum(v ** 2)
+        def loss(p, net):
+            logits, v = net.apply(p, obs)
+            return jnp.sum(jax.nn.log_softmax(logits)[:, 0]) + jnp.sum(v ** 2)
 
-    ref_out = nets["im2col"].apply(params, obs)
-    ref_grad = jax.grad(loss)(params, nets["im2col"])
-    for a in ("winograd", "auto"):
-        out = jax.jit(nets[a].apply)(params, obs)
-        grad = jax.jit(jax.grad(loss), static_argnums=1)(params, nets[a])
-        for x, y in zip(jax.tree.leaves((out, grad)), jax.tree.leaves((ref_out, ref_grad)),
-                        strict=True):
-            # float32 rounding of sums taken in another order: relative to the array's scale
-            assert float(jnp.abs(x - y).max()) <= 1e-5 * float(jnp.abs(y).max()), a
+        ref_out = nets["im2col"].apply(params, obs)
+        ref_grad = jax.grad(loss)(params, nets["im2col"])
+        for a in ("winograd", "auto"):
+            assert (jax.tree.map(jnp.shape, nets[a].init(jax.random.PRNGKey(0), obs[:1]))
+                    == jax.tree.map(jnp.shape, params))
+            out = jax.jit(nets[a].apply)(params, obs)
+            grad = jax.jit(jax.grad(loss), static_argnums=1)(params, nets[a])
+            for x, y in zip(jax.tree.leaves((out, grad)), jax.tree.leaves((ref_out, ref_grad)),
+                            strict=True):
+                # float32 rounding of sums taken in another order: relative to the scale
+                assert float(jnp.abs(x - y).max()) <= 1e-5 * float(jnp.abs(y).max()), a
     auto = C.NetworkConfig(kind="authors_cnn", conv_algorithm="auto")
     assert conv_algorithm(auto, (256, 7, 7, 64)) == "winograd"
     assert conv_algorithm(auto, (256, 8, 8, 32)) == "im2col"
     assert conv_algorithm(auto, (256, 8, 8, 64)) == "im2col"  # 7x7 output: padded tiles
+
+
+def test_block_dense_is_dense_on_the_flattened_blocks():
+    """BlockDense reads Winograd's block layout and gives nn.Dense's value on the
+    flattened (H, W, O) output, with nn.Dense's parameters and initialisation, and the
+    same gradients (kernel, bias and input), alone and under vmap."""
+    import flax.linen as nn
+
+    from artjax.networks import BlockDense
+
+    m, th, tw, o = 3, 2, 2, 5
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(8), 3)
+    img = jax.random.normal(k1, (2, 4, th * m, tw * m, o))  # (vmap, batch, H, W, O)
+    blocks = img.reshape(2, 4, th, m, tw, m, o).transpose(3, 5, 0, 1, 2, 4, 6)
+    dense = nn.Dense(7, kernel_init=nn.initializers.variance_scaling(
+        0.5, "fan_avg", "truncated_normal"))
+    ours = BlockDense(7, 0.5)
+    params = dense.init(k2, img[0].reshape(4, -1))
+    assert jax.tree.map(lambda a, b: bool(jnp.all(a == b)),
+                        ours.init(k2, blocks[:, :, 0]), params) == jax.tree.map(
+        lambda _: True, params)
+    params = jax.tree.map(lambda p: p + 0.1, params)
+    cot = jax.random.normal(k3, (2, 4, 7))
+
+    def ref_loss(p, x, c):
+        return jnp.sum(dense.apply(p, x.reshape(x.shape[0], -1)) * c)
+
+    def our_loss(p, b, c):
+        return jnp.sum(ours.apply(p, b) * c)
+
+    np.testing.assert_allclose(ours.apply(params, blocks[:, :, 0]),
+                               dense.apply(params, img[0].reshape(4, -1)), rtol=1e-5, atol=1e-5)
+    g_ref = jax.grad(ref_loss, argnums=(0, 1))(params, img[0], cot[0])
+    g_ours = jax.jit(jax.grad(our_loss, argnums=(0, 1)))(params, blocks[:, :, 0], cot[0])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5),
+                 g_ours[0], g_ref[0])
+    g_img = g_ours[1].transpose(2, 3, 0, 4, 1, 5).reshape(img[0].shape)
+    np.testing.assert_allclose(g_img, g_ref[1], rtol=1e-5, atol=1e-5)
+    batched = jax.jit(jax.vmap(jax.grad(our_loss), in_axes=(None, 2, 0)))(params, blocks, cot)
+    for i in range(2):
+        alone = jax.grad(ref_loss)(params, img[i], cot[i])
+        jax.tree.map(lambda a, b, i=i: np.testing.assert_allclose(a[i], b, rtol=1e-5,
+                                                                  atol=1e-5), batched, alone)
+
+
+def test_patch_product_gradients_under_vmap():
+    """The first layer's product takes its kernel gradient by hand (`patch_product`):
+    the same gradients as the plain product's, alone and under vmap (how runs call it)."""
+    from artjax.networks import patch_product
+
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(9), 3)
+    p = jax.random.normal(k1, (3, 40, 12))
+    w = jax.random.normal(k2, (12, 8))
+    c = jax.random.normal(k3, (3, 40, 8))
+
+    def grads(f, p, w, c):
+        return jax.grad(lambda p, w: jnp.sum(f(p, w) * c), argnums=(0, 1))(p, w)
+
+    batched = jax.jit(jax.vmap(lambda p, c: grads(patch_product, p, w, c)))(p, c)
+    for i in range(3):
+        ref = grads(jnp.matmul, p[i], w, c[i])
+        for a, b in zip(batched, ref, strict=True):
+            np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-5)
