@@ -142,7 +142,7 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     """`traj` with `value` = V(obs) (unless `has_values`: the policy's own, kept) and
     `bootstrap_value` = V(final_obs) where truncated.
 
-    V(obs) runs in blocks of about `VALUE_BLOCK` observations (whole rollout steps), so
+    V(obs) runs in blocks of at most `VALUE_BLOCK` observations (whole rollout steps), so
     the critic's products have a minibatch's rows instead of the env batch's (64 for USAR,
     where the authors' CNN ran its rollout's critic at about two thirds of its update's
     speed per sample). V(final_obs) is needed only where an episode was truncated (a few
@@ -156,8 +156,12 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     if has_values:
         value = traj.value
     else:
-        per_block = max(1, min(length, VALUE_BLOCK // n))
-        value = jax.lax.map(value_fn, traj.obs, batch_size=per_block)
+        # whole steps per block, a divisor of the length: the critic sees a plain batch
+        # (lax.map's own batching vmaps it, which cost a relayout copy of the CNN's blocks)
+        per_block = max(d for d in range(1, length + 1)
+                        if length % d == 0 and (d * n <= VALUE_BLOCK or d == 1))
+        blocks = traj.obs.reshape((length // per_block, per_block * n, *traj.obs.shape[2:]))
+        value = jax.lax.map(value_fn, blocks).reshape(length, n)
     flat_obs = final_obs.reshape((length * n, *final_obs.shape[2:]))
     flat = traj.truncated.reshape(-1)
     count = jnp.sum(flat, dtype=jnp.int32)
