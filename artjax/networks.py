@@ -18,11 +18,12 @@ from artjax.config import NetworkConfig
 MASKED_LOGIT = -1e9  # finite, so masked entries give exact zeros in softmax and entropy
 
 
+def _dense_init(scale: float):
+    return nn.initializers.variance_scaling(scale, "fan_avg", "truncated_normal")
+
+
 def _dense(features: int, scale: float = 1.0, name: str | None = None) -> nn.Dense:
-    return nn.Dense(
-        features, name=name,
-        kernel_init=nn.initializers.variance_scaling(scale, "fan_avg", "truncated_normal"),
-    )
+    return nn.Dense(features, name=name, kernel_init=_dense_init(scale))
 
 
 class Conv2x2(nn.Module):
@@ -176,11 +177,8 @@ class BlockDense(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         ma, mb, *lead, th, tw, o = x.shape
-        kernel = self.param(
-            "kernel",
-            nn.initializers.variance_scaling(self.scale, "fan_avg", "truncated_normal"),
-            (th * ma * tw * mb * o, self.features),
-        )
+        kernel = self.param("kernel", _dense_init(self.scale),
+                            (th * ma * tw * mb * o, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         per_block = kernel.reshape(th, ma, tw, mb, o, self.features).transpose(1, 3, 0, 2, 4, 5)
         per_block = per_block.reshape(ma * mb, th * tw * o, self.features)

@@ -33,7 +33,7 @@ class Transition(NamedTuple):
     reward: jax.Array
     terminated: jax.Array
     truncated: jax.Array
-    bootstrap_value: jax.Array  # V(final_obs) where truncated, else 0
+    bootstrap_value: jax.Array  # V(final_obs) where truncated, else 0 (None inside the loop)
     episode_done: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
@@ -126,21 +126,15 @@ def rollout(
     carry, (traj, final_obs) = jax.lax.scan(
         one_step, (env_state, obs, mask), (jax.random.split(key, length), jnp.arange(length))
     )
-    return carry, _add_values(traj, final_obs, value_fn, _returns_values(policy, obs, mask))
-
-
-def _returns_values(policy, obs, mask) -> bool:
-    """Whether `policy` returns `(logits, value)` rather than logits (traced, not run)."""
-    return isinstance(jax.eval_shape(policy, obs, mask), tuple)
+    return carry, _add_values(traj, final_obs, value_fn)
 
 
 VALUE_BLOCK = 256  # observations per critic call after a rollout (a PPO minibatch)
 
 
-def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | None,
-                has_values: bool = False):
-    """`traj` with `value` = V(obs) (unless `has_values`: the policy's own, kept) and
-    `bootstrap_value` = V(final_obs) where truncated.
+def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | None):
+    """`traj` with `value` = V(obs) (where the loop left it None; a policy's own values
+    are kept) and `bootstrap_value` = V(final_obs) where truncated (0 elsewhere).
 
     V(obs) runs in blocks of at most `VALUE_BLOCK` observations (whole rollout steps), so
     the critic's products have a minibatch's rows instead of the env batch's (64 for USAR,
@@ -150,12 +144,13 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     are gathered, truncated ones first, and the critic runs on `num_envs` of them at a
     time for as many blocks as there are truncations (`lax.while_loop`, usually one);
     computing it on every step's `final_obs` was a third of the rollout's network work."""
-    if value_fn is None:
-        return traj
     length, n = traj.reward.shape
-    if has_values:
-        value = traj.value
-    else:
+    if value_fn is None:
+        zeros = jnp.zeros((length, n), jnp.float32)
+        return traj._replace(value=zeros if traj.value is None else traj.value,
+                             bootstrap_value=zeros)
+    value = traj.value
+    if value is None:
         # whole steps per block, a divisor of the length: the critic sees a plain batch
         # (lax.map's own batching vmaps it, which cost a relayout copy of the CNN's blocks)
         per_block = max(d for d in range(1, length + 1)
@@ -202,15 +197,13 @@ def _step_parts(policy, action_fn, reward_fn):
 
     def record(acted: _Acted, out):
         next_obs, env_state, reward, term, trunc, info = out
-        zeros = jnp.zeros(trunc.shape, jnp.float32)
         if reward_fn is not None:
             info = {**info, "terminated": term, "truncated": trunc}
             reward = reward_fn(reward, acted.obs, acted.action, next_obs, info)
         tr = Transition(
             obs=acted.obs, mask=acted.mask, action=acted.action, log_prob=acted.log_prob,
-            logits=acted.logits, value=zeros if acted.value is None else acted.value,
-            reward=reward, terminated=term,
-            truncated=trunc, bootstrap_value=zeros, episode_done=info["episode_done"],
+            logits=acted.logits, value=acted.value, reward=reward, terminated=term,
+            truncated=trunc, bootstrap_value=None, episode_done=info["episode_done"],
             episode_return=info["episode_return"], episode_length=info["episode_length"],
             advised=acted.advised,
         )
@@ -285,7 +278,7 @@ def _rollout_pipelined(env, env_params, policy, value_fn, env_state, obs, mask, 
     traj, final_obs = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), tr_a, tr_b)
     state = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), st_a, st_b)
     carry = (state, jnp.concatenate([obs_a, obs_b]), jnp.concatenate([mask_a, mask_b]))
-    return carry, _add_values(traj, final_obs, value_fn, _returns_values(policy, obs, mask))
+    return carry, _add_values(traj, final_obs, value_fn)
 
 
 def gae(

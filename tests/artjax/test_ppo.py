@@ -53,13 +53,13 @@ def test_kl_coefficient_rule():
     assert float(ppo.adapt_kl_coeff(0.5, 0.01, cfg)) == 0.5
 
 
-def test_masked_actions_are_never_sampled():
-    env = envs.make("usar")
+def _mlp_learner(env, num_envs, length, seed):
+    """A USAR trainer with a small MLP, its initial state and its `policy` / `value_fn`."""
     cfg = C.preset("usar")
-    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=32, rollout_length=64,
+    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=num_envs, rollout_length=length,
                                    network=C.NetworkConfig(kind="mlp", hidden=(16,))))
     trainer = make_train(env, cfg)
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = trainer.init(jax.random.PRNGKey(seed))
     net = trainer.network
 
     def policy(obs, mask):
@@ -68,6 +68,12 @@ def test_masked_actions_are_never_sampled():
     def value_fn(obs):
         return net.apply(state.params, obs, method=type(net).value)
 
+    return state, policy, value_fn
+
+
+def test_masked_actions_are_never_sampled():
+    env = envs.make("usar")
+    state, policy, value_fn = _mlp_learner(env, 32, 64, seed=0)
     _, traj = jax.jit(lambda s: ppo.rollout(
         env, env.default_params, policy, value_fn, s.env_state, s.obs, s.mask, s.key, 400))(state)
     legal = np.take_along_axis(np.asarray(traj.mask), np.asarray(traj.action)[..., None], -1)
@@ -85,19 +91,7 @@ def test_rollout_values_equal_the_critic_on_each_step():
     env = envs.make("usar")
     n, steps = 6, 30
     p = env.default_params.replace(max_steps=jnp.int32(4))
-    cfg = C.preset("usar")
-    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=n, rollout_length=steps,
-                                   network=C.NetworkConfig(kind="mlp", hidden=(16,))))
-    trainer = make_train(env, cfg)
-    state = trainer.init(jax.random.PRNGKey(5))
-    net = trainer.network
-
-    def policy(obs, mask):
-        return net.apply(state.params, obs, mask)[0]
-
-    def value_fn(obs):
-        return net.apply(state.params, obs, method=type(net).value)
-
+    state, policy, value_fn = _mlp_learner(env, n, steps, seed=5)
     traj = jax.jit(lambda s: ppo.rollout(
         env, p, policy, value_fn, s.env_state, s.obs, s.mask, s.key, steps))(state)[1]
     assert int(traj.truncated.sum()) > 2 * n  # more truncations than one block holds
@@ -131,19 +125,9 @@ def test_pipelined_rollout_is_two_half_batches_stepped_in_turn():
     # in a plain loop with the pipelined key layout (the step key split into A's and B's):
     # what it adds is only the order, which matters for host-backed envs (Skiing).
     env = envs.make("usar")
-    cfg = C.preset("usar")
     n, steps = 5, 12  # odd: halves of 3 and 2
-    cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=n, rollout_length=steps,
-                                   network=C.NetworkConfig(kind="mlp", hidden=(16,))))
-    trainer = make_train(env, cfg)
-    state = trainer.init(jax.random.PRNGKey(3))
-    net, p = trainer.network, env.default_params
-
-    def policy(obs, mask):
-        return net.apply(state.params, obs, mask)[0]
-
-    def value_fn(obs):
-        return net.apply(state.params, obs, method=type(net).value)
+    state, policy, value_fn = _mlp_learner(env, n, steps, seed=3)
+    p = env.default_params
 
     (end_state, end_obs, end_mask), traj = jax.jit(lambda s: ppo.rollout(
         env, p, policy, value_fn, s.env_state, s.obs, s.mask, s.key, steps,
