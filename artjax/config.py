@@ -83,6 +83,13 @@ class PPOConfig:
     num_epochs: int = 3
     normalize_advantages: bool = True
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    # The minibatch's gradient is the mean of `minibatch_size / microbatch_size` gradients
+    # of equal parts, taken one after another (the same gradient up to float32 rounding:
+    # every loss term is a mean over samples). 0 = automatic: `ppo.AUTO_MICROBATCH` (64)
+    # for the convolutional kinds on the CPU, where a 256-sample pass of the authors' CNN
+    # outgrows the caches and its element-wise work runs at memory speed (RESULTS.md,
+    # session 15); the whole minibatch otherwise.
+    microbatch_size: int = 0
 
     @property
     def batch_size(self) -> int:
@@ -465,6 +472,11 @@ def _validate_ppo(p: PPOConfig, prefix: str) -> None:
             f"{prefix}minibatch_size: {p.minibatch_size} does not divide the batch "
             f"num_envs x rollout_length = {p.num_envs} x {p.rollout_length} = {p.batch_size}; "
             "pick a divisor"
+        )
+    if p.microbatch_size < 0 or (p.microbatch_size and p.minibatch_size % p.microbatch_size):
+        raise ConfigError(
+            f"{prefix}microbatch_size: {p.microbatch_size} must be 0 (automatic) or a "
+            f"positive divisor of minibatch_size {p.minibatch_size}"
         )
     for name in ("lr", "gamma", "clip", "vf_clip"):
         if getattr(p, name) <= 0:

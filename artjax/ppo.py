@@ -129,7 +129,7 @@ def rollout(
     return carry, _add_values(traj, final_obs, value_fn)
 
 
-VALUE_BLOCK = 256  # observations per critic call after a rollout (a PPO minibatch)
+VALUE_BLOCK = 128  # observations per critic call after a rollout
 
 
 def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | None):
@@ -137,9 +137,11 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     are kept) and `bootstrap_value` = V(final_obs) where truncated (0 elsewhere).
 
     V(obs) runs in blocks of at most `VALUE_BLOCK` observations (whole rollout steps), so
-    the critic's products have a minibatch's rows instead of the env batch's (64 for USAR,
-    where the authors' CNN ran its rollout's critic at about two thirds of its update's
-    speed per sample). V(final_obs) is needed only where an episode was truncated (a few
+    the critic's products have more rows than the env batch's (64 for USAR, where the
+    authors' CNN ran its rollout's critic at about two thirds of its update's speed per
+    sample) while a block's activations stay in cache (the critic alone over 8192 USAR
+    observations, one core: 542 / 518 / 597 / 710 ms in blocks of 64 / 128 / 256 / 512;
+    RESULTS.md, session 15). V(final_obs) is needed only where an episode was truncated (a few
     per rollout: USAR truncates at 500 steps, its rollouts are 128 long): those entries
     are gathered, truncated ones first, and the critic runs on `num_envs` of them at a
     time for as many blocks as there are truncations (`lax.while_loop`, usually one);
@@ -407,17 +409,62 @@ def shuffled_indices(key: jax.Array, n: int) -> jax.Array:
     return (jnp.sort(words) & jnp.uint32((1 << bits) - 1)).astype(jnp.int32)
 
 
+AUTO_MICROBATCH = 64
+CONV_KINDS = ("cnn", "authors_cnn")
+
+
+def microbatch_size(cfg: PPOConfig, backend: str | None = None) -> int:
+    """The samples of one gradient pass (`PPOConfig.microbatch_size`; 0 = automatic).
+
+    Automatic: `AUTO_MICROBATCH` for the convolutional networks on the CPU, else the whole
+    minibatch. A 256-sample forward and backward pass of the authors' CNN holds about 80 MB
+    of activations and their gradients, past this machine's caches, so its element-wise
+    work (ReLUs, im2col copies, Winograd's transforms, the pool) ran at memory speed; in
+    64-sample parts, taken one after another and their gradients averaged, the same
+    minibatch step ran about 2x faster on one core (RESULTS.md, session 15). On an
+    accelerator the whole minibatch is one pass."""
+    if cfg.microbatch_size:
+        return cfg.microbatch_size
+    backend = backend or jax.default_backend()
+    if (backend == "cpu" and cfg.network.kind in CONV_KINDS
+            and cfg.minibatch_size % AUTO_MICROBATCH == 0):
+        return AUTO_MICROBATCH
+    return cfg.minibatch_size
+
+
+def minibatch_gradient(grad_fn: Callable, params, mb: Batch, parts: int):
+    """`grad_fn(params, mb) -> ((loss, metrics), grads)` over `parts` equal, consecutive
+    parts of the minibatch in a `lax.scan`, averaged: the minibatch's mean-loss gradient
+    and metrics (every term of PPO's loss, and of the extra losses, is a mean over
+    samples), one part's activations alive at a time."""
+    if parts == 1:
+        return grad_fn(params, mb)
+    split = jax.tree.map(lambda x: x.reshape((parts, -1, *x.shape[1:])), mb)
+    shapes = jax.eval_shape(grad_fn, params, jax.tree.map(lambda x: x[0], split))
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    def add(total, part):
+        return jax.tree.map(jnp.add, total, grad_fn(params, part)), None
+
+    total, _ = jax.lax.scan(add, zeros, split)
+    return jax.tree.map(lambda x: x / parts, total)
+
+
 def ppo_update(params, opt_state, optimizer, apply_fn, batch: Batch, key, cfg: PPOConfig,
                kl_coeff, entropy_coef, extra_loss: Callable | None = None):
     """`num_epochs` passes of shuffled minibatch SGD. Returns `(params, opt_state, metrics)`
-    with metrics averaged over all minibatches."""
+    with metrics averaged over all minibatches. Each minibatch's gradient is taken in
+    `microbatch_size(cfg)` parts (`minibatch_gradient`)."""
     n = batch.action.shape[0]
-    grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+    value_and_grad = jax.value_and_grad(ppo_loss, has_aux=True)
+    parts = cfg.minibatch_size // microbatch_size(cfg)
+
+    def grad_fn(params, mb):
+        return value_and_grad(params, apply_fn, mb, cfg, kl_coeff, entropy_coef, extra_loss)
 
     def minibatch_step(carry, mb):
         params, opt_state = carry
-        (_, metrics), grads = grad_fn(params, apply_fn, mb, cfg, kl_coeff, entropy_coef,
-                                      extra_loss)
+        (_, metrics), grads = minibatch_gradient(grad_fn, params, mb, parts)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         metrics["grad_norm"] = optax.tree.norm(grads)

@@ -86,12 +86,27 @@ def _input_tiles(x: jax.Array, m: int) -> jax.Array:
 
 
 def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
-    """(2, 2, C, O) -> (n*n, C, O): G g G^T for every channel pair."""
+    """(2, 2, C, O) -> (n*n, C, O): G g G^T for every channel pair. As sums of the four
+    (C, O) taps (`_lincomb`), not an einsum: XLA:CPU ran the einsum as a product with a
+    (.., 2)-shaped side at a few GFLOP/s, and with PPO's minibatch taken in parts
+    (`ppo.minibatch_gradient`) it runs once a part."""
     _, g, _ = _MATRICES[m]
-    g = jnp.asarray(g, jnp.float32)
     n = m + 1
     c, o = kernel.shape[-2:]
-    return jnp.einsum("ak,bl,klco->abco", g, g, kernel).reshape(n * n, c, o)
+    rows = [[_lincomb(g[a], [kernel[0, ll], kernel[1, ll]]) for ll in range(2)]
+            for a in range(n)]
+    return jnp.stack([_lincomb(g[b], rows[a]) for a in range(n) for b in range(n)]).reshape(
+        n * n, c, o)
+
+
+def _kernel_points_adjoint(du: jax.Array, m: int) -> jax.Array:
+    """(n, n, C, O) -> (2, 2, C, O): G^T du G, the adjoint of `_kernel_points`."""
+    _, g, _ = _MATRICES[m]
+    n = m + 1
+    rows = [[_lincomb(g[:, k], [du[a, b] for a in range(n)]) for b in range(n)]
+            for k in range(2)]
+    return jnp.stack([jnp.stack([_lincomb(g[:, ll], rows[k]) for ll in range(2)])
+                      for k in range(2)])
 
 
 def _untile(y: jax.Array, lead: list[int], th: int, tw: int, h: int, w: int) -> jax.Array:
@@ -168,7 +183,7 @@ def _backward(m, residuals, dy):
 
 def _backward_blocks(m, residuals, blocks):
     v, u, x_shape = residuals
-    at, g, bt = _MATRICES[m]
+    at, _, bt = _MATRICES[m]
     n = m + 1
     *lead, h, w, c = x_shape
     o = blocks.shape[-1]
@@ -179,8 +194,7 @@ def _backward_blocks(m, residuals, blocks):
     dprod = jnp.stack([jnp.stack([_lincomb(at[:, j], [r[b] for b in range(m)]) for j in range(n)])
                        for r in rows]).reshape(n * n, -1, o)
     du = jnp.einsum("pbc,pbo->pco", v, dprod).reshape(n, n, c, o)
-    gj = jnp.asarray(g, jnp.float32)
-    dkernel = jnp.einsum("ak,bl,abco->klco", gj, gj, du)
+    dkernel = _kernel_points_adjoint(du, m)
     dv = jnp.einsum("pbo,pco->pbc", dprod, u).reshape(n, n, *lead, th, tw, c)
     # the input transform's adjoint: BT^T dV BT per tile, then the tiles' shared last
     # row/column folded onto the next tile's first (shifted pads on the tile grid)

@@ -5,13 +5,14 @@ regimes: (b) the compact `objects` network (per-step overheads dominate) and (a)
 authors' 32-64-128 CNN (matrix arithmetic dominates). Each measurement runs in its own
 process (so peak RSS is its own); the first update (compilation for JAX) is reported
 apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout forward
-+ 0.5 critic on `final_obs` + 3 x epochs for the update's forward and backward), set
++ 3 x epochs for the update's forward and backward), set
 against this machine's float32 matmul peak measured in the same run: the nominal FLOPs
 (convolutions counted as direct ones) and, for the JAX side, the products it executes
 (fewer: the authors' CNN's last layer runs by Winograd's F(3x3, 2x2), `artjax.winograd`).
 
     python benchmarks/ppo_throughput.py                  # both regimes
     python benchmarks/ppo_throughput.py --regimes objects --updates 4
+    python benchmarks/ppo_throughput.py --lockstep --regimes authors_cnn --rounds 7
 """
 
 from __future__ import annotations
@@ -30,19 +31,29 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+def matmul_reader(n: int = 2048, repeats: int = 5):
+    """A function returning one reading of the float32 matmul peak (FLOP/s): the best of
+    `repeats` (n, n) x (n, n) products, compiled once, on every core XLA uses."""
     import jax
     import jax.numpy as jnp
 
     a = jnp.ones((n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     f(a).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f(a).block_until_ready()
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best
+
+    def read() -> float:
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f(a).block_until_ready()
+            best = min(best, time.perf_counter() - t0)
+        return 2 * n**3 / best
+
+    return read
+
+
+def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
+    return matmul_reader(n, repeats)()
 
 
 def add_flop_rates(row: dict, peak: float) -> None:
@@ -68,9 +79,10 @@ def network_config(network: str):
     return C.NetworkConfig(kind=network, hidden=())
 
 
-def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
-    """`seeds` seeds vmapped; with `devices` > 1 the seed axis is split over that many
-    (host) devices, padded to a multiple of them; steps/s counts the real seeds only."""
+def jax_updater(network: str, seeds: int, devices: int = 1):
+    """`(row, update)`: the run's description and a function that runs one PPO update of
+    `seeds` seeds vmapped (split over `devices` host devices, padded to a multiple of them)
+    and returns its wall time. The first call compiles."""
     import jax
     import jax.numpy as jnp
 
@@ -87,33 +99,43 @@ def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
     trainer = make_train(env, cfg)
     total = parallel.padded_seeds(seeds, devices)
     keys = parallel.shard(jnp.stack([jax.random.PRNGKey(s) for s in range(total)]), devices)
-    state = parallel.jit_over_seeds(jax.vmap(trainer.init), devices)(keys)
+    box = [parallel.jit_over_seeds(jax.vmap(trainer.init), devices)(keys)]
     chunk = parallel.jit_over_seeds(jax.vmap(trainer.run_chunk), devices)
-    t0 = time.perf_counter()
-    state, m = chunk(state)
-    jax.block_until_ready(m)
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(updates):
+
+    def update() -> float:
         t0 = time.perf_counter()
-        state, m = chunk(state)
+        box[0], m = chunk(box[0])
         jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    times.sort()
+        return time.perf_counter() - t0
+
+    row = {"impl": "jax" if devices == 1 else f"jax, {devices} devices", "network": network,
+           "seeds": seeds, "devices": devices, "padded_seeds": total,
+           "batch_size": cfg.ppo.batch_size,
+           "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
+           "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
+                                                 executed=True),
+           "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
+           # 1 forward of both towers a rollout step (the actor while acting, the critic
+           # after the loop), 3 x epochs for the update's forward and backward; the critic
+           # on `final_obs` runs on the truncated entries only (USAR truncates at 500
+           # steps: at most batch/500 of them, 0.1% of a forward), so it is left out.
+           "flops_per_step_factor": 1 + 3 * cfg.ppo.num_epochs}
+    return row, update
+
+
+def one_jax(network: str, seeds: int, updates: int, devices: int = 1) -> dict:
+    """`seeds` seeds vmapped; with `devices` > 1 the seed axis is split over that many
+    (host) devices, padded to a multiple of them; steps/s counts the real seeds only."""
+    row, update = jax_updater(network, seeds, devices)
+    first = update()
+    times = sorted(update() for _ in range(updates))
     per_update = times[len(times) // 2]
-    return {"impl": "jax" if devices == 1 else f"jax, {devices} devices", "network": network,
-            "seeds": seeds, "devices": devices, "padded_seeds": total,
-            "steps_per_s": seeds * cfg.ppo.batch_size / per_update,
-            "batch_size": cfg.ppo.batch_size,
-            "first_update_s": first, "update_s": times,
-            "flops_forward": count_flops(net, env.observation_shape, env.num_actions),
-            "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
-                                                  executed=True),
-            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
-            "flops_per_step_factor": 1.5 + 3 * cfg.ppo.num_epochs}
+    return {**row, "steps_per_s": seeds * row["batch_size"] / per_update,
+            "first_update_s": first, "update_s": times}
 
 
-def one_torch(network: str, updates: int) -> dict:
+def torch_updater(network: str):
+    """`(row, update)` for the torch peer (2 threads), as `jax_updater`."""
     import torch
 
     from artjax.networks import count_flops
@@ -121,11 +143,19 @@ def one_torch(network: str, updates: int) -> dict:
 
     torch.set_num_threads(2)
     net = network_config(network)
-    out = ppo_torch.run(network, updates=updates + 1, hidden=net.hidden)
-    return {"impl": f"torch {torch.__version__}", "network": network, "seeds": 1,
-            "steps_per_s": out["steps_per_s"], "first_update_s": None,
-            "update_s": out["update_s"], "flops_forward": count_flops(net, (17, 17, 3), 7),
-            "hidden": list(net.hidden), "flops_per_step_factor": 1 + 3 * 4}
+    ppo = ppo_torch.TorchPPO(network, hidden=net.hidden)
+    row = {"impl": f"torch {torch.__version__}", "network": network, "seeds": 1,
+           "batch_size": ppo.num_envs * ppo.steps,
+           "flops_forward": count_flops(net, (17, 17, 3), 7), "hidden": list(net.hidden),
+           "flops_per_step_factor": 1 + 3 * ppo.epochs}
+    return row, ppo.update
+
+
+def one_torch(network: str, updates: int) -> dict:
+    row, update = torch_updater(network)
+    times = [update() for _ in range(updates + 1)][1:]
+    return {**row, "steps_per_s": row["batch_size"] / sorted(times)[len(times) // 2],
+            "first_update_s": None, "update_s": times}
 
 
 def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
@@ -167,6 +197,165 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
             "peak_rss_mb": max(r["peak_rss_mb"] for r in rows)}
 
 
+# --- lockstep: the rows timed in turn, update by update, in one run ------------------------
+PROTOCOL = "@lockstep "
+# The layout of each regime's JAX side in `--lockstep`: its best in the separate rows
+# (RESULTS.md): the CNN's 2 seeds in 2 processes pinned to a core each; the compact
+# network's 5 seeds over 5 host devices in one process.
+LOCKSTEP_LAYOUT = {"authors_cnn": ("pinned", 2), "objects": ("devices", 5)}
+
+
+def _emit(obj: dict) -> None:
+    print(PROTOCOL + json.dumps(obj), flush=True)
+
+
+def serve(args) -> None:
+    """A lockstep worker: set up and run the first update (compilation), say `ready`, then
+    run one more update per line on stdin and print its time (for `matmul`: one reading of
+    the peak); at the end of stdin, print the row with the process's peak RSS."""
+    if args.one == "jax":
+        row, update = jax_updater(args.network, args.seeds, args.devices)
+    elif args.one == "torch":
+        row, update = torch_updater(args.network)
+    else:
+        row, update = {"impl": "matmul"}, matmul_reader()
+    row["first_update_s"] = update()
+    _emit({"ready": True})
+    for _ in sys.stdin:
+        _emit({"value": update()})
+    row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    _emit({"done": row})
+
+
+class _Worker:
+    """One `serve` process, driven line by line."""
+
+    def __init__(self, one: str, network: str = "objects", seeds: int = 1, devices: int = 1,
+                 core: int | None = None):
+        from artjax import parallel
+
+        env = dict(os.environ)
+        if devices > 1:  # host devices exist only if XLA hears of them before it starts
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {parallel.FLAG}={devices}".strip()
+        cmd = [sys.executable, __file__, "--one", one, "--serve", "--network", network,
+               "--seeds", str(seeds), "--devices", str(devices)]
+        pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
+        self.name = f"{one} {network} {seeds} seed(s)" + (f" on core {core}" if pin else "")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True, env=env, preexec_fn=pin)
+
+    def read(self) -> dict:
+        for line in self.proc.stdout:
+            if line.startswith(PROTOCOL):
+                return json.loads(line[len(PROTOCOL):])
+        raise RuntimeError(f"lockstep worker '{self.name}' exited {self.proc.wait()} "
+                           "before answering (its error is above)")
+
+    def go(self) -> None:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+
+    def close(self) -> dict:
+        self.proc.stdin.close()
+        row = self.read()["done"]
+        self.proc.wait()
+        return row
+
+
+def _start(workers: list[_Worker]) -> list[_Worker]:
+    for w in workers:
+        w.read()  # ready
+    return workers
+
+
+def _step(workers: list[_Worker]) -> list[float]:
+    """One update (or reading) of every worker of a group at once; their values."""
+    for w in workers:
+        w.go()
+    return [w.read()["value"] for w in workers]
+
+
+def lockstep(network: str, rounds: int, seeds: int | None = None,
+             layout: str | None = None) -> dict:
+    """The torch peer, the JAX side in its best layout and the matmul peak, timed in turn
+    in one run: each round runs one torch update, one JAX update (all its processes at
+    once) and one peak reading, in alternating order, every process set up and compiled
+    before the first round. A shared machine's speed wanders by up to 2x within minutes
+    here; the rows of separate processes, minutes apart, each see a different machine,
+    while a round's three measurements are seconds apart, so each round's ratio (and its
+    share of its own peak reading) is read from one machine state. Reported: every round
+    and the medians over rounds."""
+    kind, default_seeds = LOCKSTEP_LAYOUT[network]
+    kind, seeds = layout or kind, seeds or default_seeds
+    cores = sorted(os.sched_getaffinity(0))
+    if kind == "pinned" and len(cores) < 2:
+        kind = "devices"
+    matmul = _start([_Worker("matmul")])
+    torch_w = _start([_Worker("torch", network)])
+    if kind == "pinned":
+        shares = [seeds // len(cores) + (i < seeds % len(cores)) for i in range(len(cores))]
+        jax_w = _start([_Worker("jax", network, share, 1, core)
+                        for share, core in zip(shares, cores, strict=True) if share])
+    else:
+        jax_w = _start([_Worker("jax", network, seeds, devices=seeds)])
+    groups = {"matmul": matmul, "torch": torch_w, "jax": jax_w}
+    out_rounds = []
+    for r in range(rounds):
+        order = list(groups) if r % 2 == 0 else list(groups)[::-1]
+        values = {}
+        for g in order:
+            time.sleep(0.25)  # let the last group's idle threads (OpenMP's spin) stop
+            values[g] = _step(groups[g])
+        out_rounds.append({"order": order, "matmul_peak": values["matmul"][0],
+                           "torch_update_s": values["torch"][0],
+                           "jax_update_s": values["jax"]})
+    rows = {g: [w.close() for w in ws] for g, ws in groups.items()}
+    torch_row, jax_rows = rows["torch"][0], rows["jax"]
+    jax_row = {**jax_rows[0], "seeds": seeds,
+               "impl": (f"jax, {len(jax_rows)} pinned processes" if kind == "pinned"
+                        else jax_rows[0]["impl"]),
+               "shares": [r["seeds"] for r in jax_rows],
+               "first_update_s": max(r["first_update_s"] for r in jax_rows),
+               "peak_rss_mb": max(r["peak_rss_mb"] for r in jax_rows)}
+    batch = jax_row["batch_size"]
+    for rd in out_rounds:
+        rd["torch_steps_per_s"] = batch / rd["torch_update_s"]
+        rd["jax_steps_per_s"] = seeds * batch / max(rd["jax_update_s"])  # the slowest process
+        rd["ratio_vs_torch"] = rd["jax_steps_per_s"] / rd["torch_steps_per_s"]
+        for side, row in (("torch", torch_row), ("jax", jax_row)):
+            flops = row["flops_per_step_factor"] * rd[f"{side}_steps_per_s"]
+            executed = row.get("flops_forward_executed", row["flops_forward"])
+            rd[f"{side}_fraction_of_matmul_peak"] = row["flops_forward"] * flops / rd["matmul_peak"]
+            rd[f"{side}_fraction_of_matmul_peak_executed"] = executed * flops / rd["matmul_peak"]
+
+    def median(key):
+        vals = sorted(rd[key] for rd in out_rounds)
+        n = len(vals)
+        return vals[n // 2] if n % 2 else 0.5 * (vals[n // 2 - 1] + vals[n // 2])
+
+    summary = {k: median(k) for k in (
+        "ratio_vs_torch", "torch_steps_per_s", "jax_steps_per_s", "matmul_peak",
+        "jax_fraction_of_matmul_peak", "jax_fraction_of_matmul_peak_executed",
+        "torch_fraction_of_matmul_peak")}
+    ratios = [rd["ratio_vs_torch"] for rd in out_rounds]
+    summary.update(ratio_min=min(ratios), ratio_max=max(ratios),
+                   matmul_peak_max=max(rd["matmul_peak"] for rd in out_rounds))
+    return {"network": network, "layout": kind, "seeds": seeds, "rounds": out_rounds,
+            "median": summary, "torch": torch_row, "jax": jax_row,
+            "matmul": rows["matmul"][0]}
+
+
+def print_lockstep(res: dict) -> None:
+    m = res["median"]
+    print(f"{res['network']:>11} lockstep, {res['jax']['impl']}, {res['seeds']} seed(s), "
+          f"{len(res['rounds'])} rounds: {m['ratio_vs_torch']:.2f}x torch (median; rounds "
+          f"{m['ratio_min']:.2f}-{m['ratio_max']:.2f}x), JAX {m['jax_steps_per_s']:,.0f} vs "
+          f"torch {m['torch_steps_per_s']:,.0f} steps/s, JAX at "
+          f"{100 * m['jax_fraction_of_matmul_peak']:.1f}% of its round's matmul peak "
+          f"(executed {100 * m['jax_fraction_of_matmul_peak_executed']:.1f}%; peak median "
+          f"{m['matmul_peak'] / 1e9:.0f} GFLOP/s)", flush=True)
+
+
 def measure(args) -> dict:
     if args.one == "pinned":
         return pinned(args.network, args.seeds, args.processes, args.updates)
@@ -191,9 +380,25 @@ def main(argv=None):
     ap.add_argument("--network", default="objects", help=argparse.SUPPRESS)
     ap.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--devices", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--lockstep", action="store_true",
+                    help="time torch, JAX (each regime's best layout) and the matmul peak in "
+                         "turn, update by update, every process compiled first (see lockstep)")
+    ap.add_argument("--rounds", type=int, default=7, help="--lockstep: rounds to time")
     args = ap.parse_args(argv)
+    if args.serve:
+        serve(args)
+        return
     if args.one:
         print(json.dumps(measure(args)))
+        return
+    if args.lockstep:
+        results = []
+        for network in args.regimes.split(","):
+            results.append(lockstep(network, args.rounds))
+            print_lockstep(results[-1])
+        if args.json:
+            args.json.write_text(json.dumps({"lockstep": results}, indent=1))
         return
 
     def sub(*extra, devices=1):

@@ -69,26 +69,34 @@ class Agent(nn.Module):
         return logits, self.critic(x).squeeze(-1)
 
 
-def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: int = 128,
-        minibatch: int = 256, epochs: int = 4, seed: int = 0,
-        hidden: tuple[int, ...] | None = None) -> dict:
-    """Train for `updates` PPO iterations; returns steps/s of the timed (all but first).
-    `hidden`: the `objects` MLP's sizes (default: artjax's USAR preset's; the CNN has none)."""
-    if hidden is None:
-        from artjax.config import preset
+class TorchPPO:
+    """The peer's training state; `update()` runs one PPO iteration (rollout, GAE, epochs of
+    minibatches) and returns its wall time. One object per run, so a benchmark can time
+    updates one at a time, in step with other processes (`ppo_throughput.py --lockstep`)."""
 
-        hidden = preset("usar").ppo.network.hidden
-    torch.manual_seed(seed)
-    venv = make_vector(num_envs, seed=seed)
-    obs, info = venv.reset(seed=seed)
-    mask = info["action_mask"].astype(bool)
-    agent = Agent(network, tuple(hidden))
-    opt = torch.optim.Adam(agent.parameters(), lr=2e-3, eps=1e-5)
-    gamma, lam, clip, vf_clip, kl_coeff = 0.99, 0.8, 0.2, 10.0, 0.5
-    times = []
-    ep_ret = np.zeros(num_envs, np.float64)
-    curve = []  # (env steps, mean return of the episodes that ended in the update)
-    for u in range(updates):
+    def __init__(self, network: str = "objects", num_envs: int = 64, steps: int = 128,
+                 minibatch: int = 256, epochs: int = 4, seed: int = 0,
+                 hidden: tuple[int, ...] | None = None):
+        if hidden is None:
+            from artjax.config import preset
+
+            hidden = preset("usar").ppo.network.hidden
+        torch.manual_seed(seed)
+        self.num_envs, self.steps, self.minibatch, self.epochs = num_envs, steps, minibatch, epochs
+        self.venv = make_vector(num_envs, seed=seed)
+        self.obs, info = self.venv.reset(seed=seed)
+        self.mask = info["action_mask"].astype(bool)
+        self.agent = Agent(network, tuple(hidden))
+        self.opt = torch.optim.Adam(self.agent.parameters(), lr=2e-3, eps=1e-5)
+        self.ep_ret = np.zeros(num_envs, np.float64)
+        self.updates = 0
+        self.curve = []  # (env steps, mean return of the episodes that ended in the update, n)
+
+    def update(self) -> float:
+        gamma, lam, clip, vf_clip, kl_coeff = 0.99, 0.8, 0.2, 10.0, 0.5
+        agent, opt, venv = self.agent, self.opt, self.venv
+        num_envs, steps, minibatch = self.num_envs, self.steps, self.minibatch
+        obs, mask, ep_ret = self.obs, self.mask, self.ep_ret
         t0 = time.perf_counter()
         finished = []
         xs, masks, acts, logps, olds, vals, rews, dones = [], [], [], [], [], [], [], []
@@ -118,12 +126,13 @@ def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: i
                 gae = delta + gamma * lam * cont * gae
                 adv[t] = gae
             ret = adv + torch.stack(vals)
+        self.obs, self.mask = obs, mask
         b = {k: torch.cat(v) if k in ("x", "m", "old") else torch.stack(v).reshape(-1)
              for k, v in (("x", xs), ("m", masks), ("a", acts), ("logp", logps), ("old", olds))}
         b_adv, b_ret = adv.reshape(-1), ret.reshape(-1)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)
         n = steps * num_envs
-        for _ in range(epochs):
+        for _ in range(self.epochs):
             perm = torch.randperm(n)
             for i in range(0, n, minibatch):
                 idx = perm[i : i + minibatch]
@@ -142,9 +151,20 @@ def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: i
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
                 opt.step()
-        times.append(time.perf_counter() - t0)
-        curve.append(((u + 1) * steps * num_envs,
-                      float(np.mean(finished)) if finished else float("nan"), len(finished)))
+        seconds = time.perf_counter() - t0
+        self.updates += 1
+        self.curve.append((self.updates * n, float(np.mean(finished)) if finished else float("nan"),
+                           len(finished)))
+        return seconds
+
+
+def run(network: str = "objects", updates: int = 3, num_envs: int = 64, steps: int = 128,
+        minibatch: int = 256, epochs: int = 4, seed: int = 0,
+        hidden: tuple[int, ...] | None = None) -> dict:
+    """Train for `updates` PPO iterations; returns steps/s of the timed (all but first).
+    `hidden`: the `objects` MLP's sizes (default: artjax's USAR preset's; the CNN has none)."""
+    ppo = TorchPPO(network, num_envs, steps, minibatch, epochs, seed, hidden)
+    times = [ppo.update() for _ in range(updates)]
     timed = times[1:] or times
     return {"steps_per_s": steps * num_envs / float(np.median(timed)), "update_s": timed,
-            "curve": curve}
+            "curve": ppo.curve}

@@ -40,6 +40,9 @@ def test_bad_run_fields_are_named(change, match):
     "change, match",
     [
         (dict(minibatch_size=300), "ppo.minibatch_size: 300 does not divide the batch"),
+        (dict(microbatch_size=100), "ppo.microbatch_size: 100 must be 0 .automatic. or a "
+                                    "positive divisor of minibatch_size 256"),
+        (dict(microbatch_size=-64), "ppo.microbatch_size: -64 must be 0"),
         (dict(num_envs=0), "ppo.num_envs: must be positive"),
         (dict(lr=-1.0), "ppo.lr: must be positive"),
         (dict(lr_schedule=((5, 1e-3), (0, 1e-4))), "ppo.lr_schedule: give"),

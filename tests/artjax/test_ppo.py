@@ -9,6 +9,7 @@ import numpy as np
 import envs
 from artjax import config as C
 from artjax import ppo
+from artjax.networks import ActorCritic
 from artjax.train import make_train
 
 
@@ -184,3 +185,66 @@ def test_shuffled_indices_are_permutations_with_uniform_positions():
     where = np.argsort(np.asarray(perms), axis=1)[:, :2] // 256  # samples 0 and 1
     share = np.mean(where[:, 0] == where[:, 1])
     assert abs(share - 255 / 8191) < 4 * np.sqrt(0.03 * 0.97 / 2000), share
+
+
+def _small_batch(env, n, steps, seed):
+    """A flattened PPO batch of a small MLP learner, its trainer's network and params."""
+    state, policy, value_fn = _mlp_learner(env, n, steps, seed)
+    cfg = C.preset("usar").ppo
+    traj = jax.jit(lambda s: ppo.rollout(
+        env, env.default_params, policy, value_fn, s.env_state, s.obs, s.mask, s.key,
+        steps))(state)[1]
+    batch = ppo.make_batch(traj, jnp.zeros(n), cfg)
+    return state, batch, cfg
+
+
+def test_a_minibatch_gradient_in_parts_equals_the_whole():
+    # Every PPO loss term (and kickstarting's extra one) is a mean over samples, so the
+    # mean of 4 parts' gradients and metrics is the minibatch's, up to float32 rounding.
+    env = envs.make("usar")
+    state, batch, cfg = _small_batch(env, 8, 8, seed=3)
+    net = C.NetworkConfig(kind="mlp", hidden=(16,))
+    model = ActorCritic(net, env.num_actions)
+
+    def extra(params, mb, logits):
+        ce = -jnp.sum(jax.nn.softmax(mb.logits) * jax.nn.log_softmax(logits), -1).mean()
+        return 0.3 * ce, {"ce": ce}
+
+    def grad_fn(params, mb):
+        return jax.value_and_grad(ppo.ppo_loss, has_aux=True)(
+            params, model.apply, mb, cfg, jnp.float32(0.5), jnp.float32(0.01), extra)
+
+    whole = jax.jit(lambda p, b: ppo.minibatch_gradient(grad_fn, p, b, 1))(state.params, batch)
+    parts = jax.jit(lambda p, b: ppo.minibatch_gradient(grad_fn, p, b, 4))(state.params, batch)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(parts), strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7)
+    assert float(parts[0][1]["ce"]) > 0 and set(parts[0][1]) == set(whole[0][1])
+
+
+def test_microbatch_size_resolution():
+    cnn = replace(C.preset("usar").ppo, network=C.NetworkConfig(kind="authors_cnn", hidden=()))
+    assert ppo.microbatch_size(cnn, "cpu") == ppo.AUTO_MICROBATCH == 64
+    assert ppo.microbatch_size(cnn, "gpu") == cnn.minibatch_size
+    assert ppo.microbatch_size(C.preset("usar").ppo, "cpu") == 256  # the `objects` MLP
+    assert ppo.microbatch_size(replace(cnn, microbatch_size=32), "gpu") == 32
+    odd = replace(cnn, minibatch_size=100)  # 64 does not divide it: the whole minibatch
+    assert ppo.microbatch_size(odd, "cpu") == 100
+
+
+def test_an_update_with_microbatches_matches_the_whole_minibatch():
+    # Two whole trainers, microbatch_size 16 vs the whole 64-sample minibatch: the same
+    # rollout and, after one update, parameters equal up to float32 rounding.
+    env = envs.make("usar")
+    cfg = C.preset("usar")
+    small = replace(cfg.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
+                    network=C.NetworkConfig(kind="mlp", hidden=(16,)))
+    out = []
+    for mb in (0, 16):
+        run = C.validate(replace(cfg, total_steps=128, chunk_updates=1,
+                                 ppo=replace(small, microbatch_size=mb)))
+        trainer = make_train(env, run)
+        state, metrics = jax.jit(trainer.run_chunk)(trainer.init(jax.random.PRNGKey(0)))
+        out.append((state.params, metrics))
+    for a, b in zip(jax.tree.leaves(out[0][0]), jax.tree.leaves(out[1][0]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(out[0][1]["total_loss"], out[1][1]["total_loss"], rtol=1e-4)
