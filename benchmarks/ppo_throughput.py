@@ -385,6 +385,8 @@ def main(argv=None):
                     help="time torch, JAX (each regime's best layout) and the matmul peak in "
                          "turn, update by update, every process compiled first (see lockstep)")
     ap.add_argument("--rounds", type=int, default=7, help="--lockstep: rounds to time")
+    ap.add_argument("--lockstep-seeds", type=int, default=0,
+                    help="--lockstep: the JAX side's seeds (0: its layout's, LOCKSTEP_LAYOUT)")
     args = ap.parse_args(argv)
     if args.serve:
         serve(args)
@@ -395,7 +397,7 @@ def main(argv=None):
     if args.lockstep:
         results = []
         for network in args.regimes.split(","):
-            results.append(lockstep(network, args.rounds))
+            results.append(lockstep(network, args.rounds, args.lockstep_seeds or None))
             print_lockstep(results[-1])
         if args.json:
             args.json.write_text(json.dumps({"lockstep": results}, indent=1))

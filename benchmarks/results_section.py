@@ -189,7 +189,34 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
              ""]
     lines += _table(["network", "side", "seeds", "devices", "steps/s (all seeds)", "vs torch",
                      "of matmul peak", "executed", "first update", "peak RSS"], rows)
+    if part.get("lockstep"):
+        lines += [""] + lockstep_lines(part)
+        by_net = {r["network"]: r for r in part["lockstep"]}
+        target["lockstep"] = by_net
     return lines, target
+
+
+def lockstep_lines(part: dict) -> list[str]:
+    """The rows timed in turn (`--lockstep`): the medians over rounds the targets use."""
+    rows = []
+    for r in part["lockstep"]:
+        m, j = r["median"], r["jax"]
+        rows.append([network_label(r | {"hidden": j.get("hidden", [])}), j["impl"], r["seeds"],
+                     len(r["rounds"]), _ratio(m["ratio_vs_torch"]),
+                     f"{m['ratio_min']:.2f}-{m['ratio_max']:.2f}x", _f(m["jax_steps_per_s"]),
+                     _f(m["torch_steps_per_s"]), _f(m["matmul_peak"] / 1e9),
+                     _f(100 * m["jax_fraction_of_matmul_peak"], "{:.1f}%"),
+                     _f(100 * m["jax_fraction_of_matmul_peak_executed"], "{:.1f}%"),
+                     _f(100 * m["torch_fraction_of_matmul_peak"], "{:.1f}%")])
+    return [f"In lockstep: `{part.get('lockstep_command', '')}`. Every process is set up and "
+            "compiled first; then each round runs one torch update, one JAX update (all its "
+            "processes at once) and one matmul peak reading, seconds apart, in alternating "
+            "order, so each round's ratio and share of the peak come from one state of the "
+            "machine (whose speed moved by up to 2x within minutes between the separate "
+            "rows above). Medians over the rounds; the targets are read from these.", ""] + _table(
+        ["network", "JAX layout", "seeds", "rounds", "vs torch (median)", "rounds' range",
+         "JAX steps/s", "torch steps/s", "peak GFLOP/s", "JAX of its round's peak",
+         "executed", "torch of its round's peak"], rows)
 
 
 def art_rows(part: dict) -> tuple[list[str], dict]:
@@ -301,9 +328,39 @@ def rss_rows(parts: dict) -> list[str]:
     return _table(["process", "peak RSS"], rows)
 
 
+def _lockstep_targets(ls: dict) -> list[list[str]]:
+    """The three PPO target rows from the lockstep medians."""
+    rows = []
+    c5, cnn = ls.get("objects"), ls.get("authors_cnn")
+
+    def where(r):
+        return (f"lockstep median of {len(r['rounds'])} rounds, {r['jax']['impl']}, "
+                f"{r['seeds']} seed(s); rounds {r['median']['ratio_min']:.2f}-"
+                f"{r['median']['ratio_max']:.2f}x")
+
+    five = c5 is not None and c5["seeds"] == 5
+    rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
+                 f"{c5['median']['ratio_vs_torch']:.2f}x ({where(c5)})" if five else "not measured",
+                 _speed(c5["median"]["ratio_vs_torch"] >= 20 if five else None)])
+    rows.append(["PPO, paper-sized network: >= 3x the torch peer",
+                 f"{cnn['median']['ratio_vs_torch']:.2f}x ({where(cnn)})" if cnn
+                 else "not measured",
+                 _speed(cnn["median"]["ratio_vs_torch"] >= 3 if cnn else None)])
+    m = cnn and cnn["median"]
+    rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
+                 f"{100 * m['jax_fraction_of_matmul_peak']:.1f}% (nominal FLOPs, median of each "
+                 f"round's share of its own peak reading; the products executed: "
+                 f"{100 * m['jax_fraction_of_matmul_peak_executed']:.1f}%)" if cnn
+                 else "not measured",
+                 _speed(m["jax_fraction_of_matmul_peak"] >= 0.8 if cnn else None)])
+    return rows
+
+
 def target_rows(env_t, ppo_t, art_t) -> list[str]:
     rows = []
-    if ppo_t is not None:
+    if ppo_t is not None and ppo_t.get("lockstep"):
+        rows += _lockstep_targets(ppo_t["lockstep"])
+    elif ppo_t is not None:
         c5 = ppo_t["compact5"]
         rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
                      f"{c5['ratio_vs_torch']:.2f}x (best 5-seed row: {_layout(c5)})"

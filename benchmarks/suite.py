@@ -199,7 +199,28 @@ class Suite:
         return {"command": "python benchmarks/ppo_throughput.py --one IMPL --network NET "
                            f"--seeds S --devices D --updates {updates} (one process per row)",
                 "timed_updates": updates, "matmul_peak": peak,
-                "matmul_peak_readings": [peak_before, peak_after], "rows": rows}
+                "matmul_peak_readings": [peak_before, peak_after], "rows": rows,
+                **self.ppo_lockstep()}
+
+    def ppo_lockstep(self) -> dict:
+        """torch, JAX (each regime's best layout) and the matmul peak timed in turn, update
+        by update (`ppo_throughput.py --lockstep`): the ratios the targets are read from,
+        since this machine's speed moves between the separate rows' processes."""
+        a = self.args
+        regimes = "objects" if a.quick else "objects,authors_cnn"
+        extra = ["--lockstep", "--regimes", regimes, "--rounds", 2 if a.quick else 7]
+        extra += ["--lockstep-seeds", 1] if a.quick else []
+        path = self.tmp / "ppo_lockstep.json"
+        self.script("ppo_throughput.py", *extra, "--json", path, log="ppo_lockstep.log")
+        results = json.loads(path.read_text())["lockstep"]
+        for r in results:
+            m = r["median"]
+            self.say(f"  lockstep {r['network']}: {m['ratio_vs_torch']:.2f}x torch (rounds "
+                     f"{m['ratio_min']:.2f}-{m['ratio_max']:.2f}x), JAX at "
+                     f"{100 * m['jax_fraction_of_matmul_peak']:.1f}% of its round's peak")
+        return {"lockstep_command": "python benchmarks/ppo_throughput.py "
+                                    + " ".join(map(str, extra)),
+                "lockstep": results}
 
     # --- the ART pipeline -----------------------------------------------------------------
     def art(self) -> dict:

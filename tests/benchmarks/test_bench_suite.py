@@ -160,6 +160,53 @@ def test_env_target_is_judged_on_the_pinned_run_against_its_own_peer():
     assert "| usar | 1,024 | 1 | 2 | 1,000,000 | NumPy+gymnasium USAR 50,000 | **20.0x** |" in table
 
 
+def _lockstep(network, seeds, ratios, fractions):
+    rounds = [{"ratio_vs_torch": r, "jax_fraction_of_matmul_peak": f} for r, f in
+              zip(ratios, fractions, strict=True)]
+    n = len(ratios)
+    med = {"ratio_vs_torch": sorted(ratios)[n // 2], "ratio_min": min(ratios),
+           "ratio_max": max(ratios), "jax_steps_per_s": 1500.0, "torch_steps_per_s": 800.0,
+           "matmul_peak": 1.6e11, "jax_fraction_of_matmul_peak": sorted(fractions)[n // 2],
+           "jax_fraction_of_matmul_peak_executed": 0.5, "torch_fraction_of_matmul_peak": 0.4}
+    return {"network": network, "layout": "pinned", "seeds": seeds, "rounds": rounds,
+            "median": med, "jax": {"impl": "jax, 2 pinned processes", "hidden": []},
+            "torch": {"impl": "torch"}}
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_medians_decide_the_ppo_targets():
+    s = fake_suite()
+    s["parts"]["ppo"]["lockstep_command"] = "python benchmarks/ppo_throughput.py --lockstep"
+    s["parts"]["ppo"]["lockstep"] = [
+        _lockstep("objects", 5, [21.0, 25.0, 19.0], [0.3, 0.3, 0.3]),
+        _lockstep("authors_cnn", 2, [1.8, 2.2, 1.9], [0.79, 0.85, 0.81]),
+    ]
+    body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
+    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    assert ("compact network, 5 seeds: >= 20x the torch peer | 21.00x (lockstep median of 3 "
+            "rounds, jax, 2 pinned processes, 5 seed(s); rounds 19.00-25.00x) | **yes**") in targets
+    assert ">= 3x the torch peer | 1.90x (lockstep median of 3 rounds" in targets
+    assert ">= 80% of the matmul peak | 81.0% (nominal FLOPs, median" in targets
+    assert targets.count("**no**") == 1  # 3x torch
+    assert "In lockstep: `python benchmarks/ppo_throughput.py --lockstep`" in body
+    assert "| authors' CNN (paper) | jax, 2 pinned processes | 2 | 3 | 1.90x | 1.80-2.20x |" in body
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_workers_answer_in_turn():
+    # The protocol of `--lockstep`'s workers (no torch needed): set up, `ready`, one value
+    # per `go`, the row with peak RSS at the end of stdin.
+    from benchmarks import ppo_throughput as pt
+
+    workers = pt._start([pt._Worker("matmul"), pt._Worker("matmul")])
+    values = [pt._step(workers) for _ in range(2)]
+    rows = [w.close() for w in workers]
+    assert all(v > 1e8 for vs in values for v in vs)  # FLOP/s readings
+    assert all(r["impl"] == "matmul" and r["peak_rss_mb"] > 0 and r["first_update_s"] > 0
+               for r in rows)
+    assert all(w.proc.returncode == 0 for w in workers)
+
+
 @pytest.mark.timeout(60)
 def test_pinned_rows_only_where_there_are_two_cores_to_pin_to(monkeypatch, tmp_path):
     from types import SimpleNamespace
