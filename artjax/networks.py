@@ -69,54 +69,48 @@ class Conv2x2(nn.Module):
 
 
 @jax.custom_vjp
-def max_first(x: jax.Array) -> jax.Array:
-    """`x.max(axis=0)` whose gradient goes to the first maximal entry along axis 0, as
-    the gradients of `nn.max_pool` and torch's pooling do, by a chain of selects, instead
-    of jnp's even split among ties (an equality mask, its count and a division over the
-    whole input, several times dearer here)."""
-    return x.max(axis=0)
+def pooled_product(patches: tuple[jax.Array, ...], kernel: jax.Array) -> jax.Array:
+    """`max_k patches[k] @ kernel` for a tuple of 2-D im2col patches (rows, K), one per
+    pool offset, and a kernel (K, N): a convolution's output max-pooled over the offsets.
+
+    Forward: one product per offset and an element-wise maximum of their outputs. As one
+    product of the stacked patches and a max over its leading axis, XLA:CPU fused the
+    product with the max into one kernel that ran 2.2x slower (the authors' CNN's first
+    layer over 8192 USAR observations in blocks of 128, one core: 243 vs 111 ms; the
+    critic after each rollout and the actor at every rollout step run it so).
+    Backward: the gradient goes to the first maximal offset (as `nn.max_pool`'s and
+    torch's pooling gradients do), by a chain of selects, instead of jnp's even split
+    among ties (an equality mask, its count and a division over the whole input); the
+    kernel's gradient is one product, `patches^T g`, shaped (K, N): autodiff of the plain
+    product under `vmap` (how every run calls the network: over seeds) gave XLA:CPU the
+    (N, K) product `g^T patches` instead, which for the first layer (K = 12, N = 32) ran 2x
+    slower on one core (3.5-3.7 ms against 1.7-1.9 ms a 256-sample minibatch)."""
+    return _pooled_product_fwd(patches, kernel)[0]
 
 
-def _max_first_fwd(x):
-    y = x.max(axis=0)
-    return y, (x, y)
+def _pooled_product_fwd(patches, kernel):
+    outs = [p @ kernel for p in patches]
+    y = outs[0]
+    for o in outs[1:]:
+        y = jnp.maximum(y, o)
+    return y, (patches, kernel, outs, y)
 
 
-def _max_first_bwd(res, dy):
-    x, y = res
+def _pooled_product_bwd(res, dy):
+    patches, kernel, outs, y = res
     taken = jnp.zeros(y.shape, bool)
     parts = []
-    for k in range(x.shape[0]):
-        win = (x[k] == y) & ~taken
+    for o in outs:
+        win = (o == y) & ~taken
         taken = taken | win
         parts.append(jnp.where(win, dy, jnp.zeros_like(dy)))
-    return (jnp.stack(parts),)
+    g = jnp.concatenate(parts)
+    stacked = jnp.concatenate(patches)
+    dpatches = jnp.split(g @ kernel.T, len(patches))
+    return tuple(dpatches), stacked.T @ g
 
 
-max_first.defvjp(_max_first_fwd, _max_first_bwd)
-
-
-@jax.custom_vjp
-def patch_product(patches: jax.Array, kernel: jax.Array) -> jax.Array:
-    """`patches @ kernel` for 2-D im2col patches (rows, K) and kernel (K, N), whose
-    kernel gradient is taken as `patches^T g`, shaped (K, N). Autodiff of the plain
-    product under `vmap` (how every run calls the network: over seeds) gave XLA:CPU the
-    (N, K) product `g^T patches` instead, which for the authors' CNN's first layer
-    (65,536 rows, K = 12, N = 32) ran 2x slower on one core (3.5-3.7 ms against
-    1.7-1.9 ms in isolation; 6-7% of a PPO update)."""
-    return patches @ kernel
-
-
-def _patch_product_fwd(patches, kernel):
-    return patches @ kernel, (patches, kernel)
-
-
-def _patch_product_bwd(res, g):
-    patches, kernel = res
-    return g @ kernel.T, patches.T @ g
-
-
-patch_product.defvjp(_patch_product_fwd, _patch_product_bwd)
+pooled_product.defvjp(_pooled_product_fwd, _pooled_product_bwd)
 
 
 class Conv2x2ReLUPool(nn.Module):
@@ -125,9 +119,9 @@ class Conv2x2ReLUPool(nn.Module):
     of `nn.max_pool(nn.relu(nn.Conv(out, (2, 2), padding="VALID")(x)), (2, 2), (2, 2))`.
 
     Computed so that nothing runs on the pool's 6-D (..., H/2, 2, W/2, 2, C) view: the
-    im2col patches are gathered separately for each of the four pool offsets, one matrix
-    product covers all four, and the pool is a maximum over that leading axis of 4 (see
-    `max_first`), taken before the bias and the ReLU (both monotone, so the order does
+    im2col patches are gathered separately for each of the four pool offsets, one product
+    each, and the pool is their element-wise maximum (`pooled_product`), taken before the
+    bias and the ReLU (both monotone, so the order does
     not change the value). With the pool as a reshape and a max after the ReLU, the ReLU,
     the max and their gradients on the 6-D view cost about as much as the layer's products
     (27 of 199 ms of a 256-sample forward and backward pass of both towers on one core:
@@ -154,10 +148,9 @@ class Conv2x2ReLUPool(nn.Module):
             jnp.concatenate([tap(i, j), tap(i, j + 1), tap(i + 1, j), tap(i + 1, j + 1)], axis=-1)
             for i in (0, 1) for j in (0, 1)
         ]
-        patches = jnp.stack(offsets).reshape(-1, 4 * c)
-        out = patch_product(patches, kernel.reshape(4 * c, self.features))
-        out = out.reshape(4, -1, self.features)
-        out = nn.relu(max_first(out) + bias)
+        patches = tuple(o.reshape(-1, 4 * c) for o in offsets)
+        out = pooled_product(patches, kernel.reshape(4 * c, self.features))
+        out = nn.relu(out + bias)
         return out.reshape(*lead, h2, w2, self.features)
 
 

@@ -170,12 +170,14 @@ def test_conv_relu_pool_equals_flax_conv_relu_max_pool():
                      g_ours["params"], g_ref)
 
 
-def test_max_first_gives_the_gradient_to_the_first_maximum():
-    from artjax.networks import max_first
+def test_pooled_product_gives_the_gradient_to_the_first_maximum():
+    from artjax.networks import pooled_product
 
+    # 3 pool offsets of one row each; offset k's output is row k of x (patch = e_k)
     x = jnp.array([[1.0, 3.0, 2.0], [1.0, 3.0, 5.0], [0.0, 3.0, 5.0]])
-    np.testing.assert_array_equal(max_first(x), [1.0, 3.0, 5.0])
-    g = jax.grad(lambda x: jnp.sum(max_first(x) * jnp.array([1.0, 2.0, 3.0])))(x)
+    patches = tuple(jnp.eye(3)[k : k + 1] for k in range(3))
+    np.testing.assert_array_equal(pooled_product(patches, x), [[1.0, 3.0, 5.0]])
+    g = jax.grad(lambda w: jnp.sum(pooled_product(patches, w) * jnp.array([1.0, 2.0, 3.0])))(x)
     np.testing.assert_array_equal(g, [[1, 2, 0], [0, 0, 3], [0, 0, 0]])
 
 
@@ -256,21 +258,27 @@ def test_block_dense_is_dense_on_the_flattened_blocks():
                                                                   atol=1e-5), batched, alone)
 
 
-def test_patch_product_gradients_under_vmap():
-    """The first layer's product takes its kernel gradient by hand (`patch_product`):
-    the same gradients as the plain product's, alone and under vmap (how runs call it)."""
-    from artjax.networks import patch_product
+def test_pooled_product_gradients_under_vmap():
+    """The first layer's pooled product takes its gradients by hand (`pooled_product`):
+    the same as autodiff of the max of plain products (no ties in random data), alone and
+    under vmap (how runs call it)."""
+    from artjax.networks import pooled_product
 
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(9), 3)
-    p = jax.random.normal(k1, (3, 40, 12))
+    p = jax.random.normal(k1, (3, 4, 40, 12))  # (seeds, offsets, rows, K)
     w = jax.random.normal(k2, (12, 8))
     c = jax.random.normal(k3, (3, 40, 8))
 
-    def grads(f, p, w, c):
-        return jax.grad(lambda p, w: jnp.sum(f(p, w) * c), argnums=(0, 1))(p, w)
+    def plain(ps, w):
+        return jnp.max(jnp.stack([q @ w for q in ps]), axis=0)
 
-    batched = jax.jit(jax.vmap(lambda p, c: grads(patch_product, p, w, c)))(p, c)
+    def grads(f, p, w, c):
+        return jax.grad(lambda p, w: jnp.sum(f(tuple(p), w) * c), argnums=(0, 1))(p, w)
+
+    batched = jax.jit(jax.vmap(lambda p, c: grads(pooled_product, p, w, c)))(p, c)
     for i in range(3):
-        ref = grads(jnp.matmul, p[i], w, c[i])
+        np.testing.assert_allclose(pooled_product(tuple(p[i]), w), plain(tuple(p[i]), w),
+                                   rtol=1e-6)
+        ref = grads(plain, p[i], w, c[i])
         for a, b in zip(batched, ref, strict=True):
             np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-5)
