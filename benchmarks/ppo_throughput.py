@@ -340,9 +340,22 @@ def lockstep(network: str, rounds: int, seeds: int | None = None,
     ratios = [rd["ratio_vs_torch"] for rd in out_rounds]
     summary.update(ratio_min=min(ratios), ratio_max=max(ratios),
                    matmul_peak_max=max(rd["matmul_peak"] for rd in out_rounds))
+    summary.update(lockstep_conservative_shares(jax_row, summary))
     return {"network": network, "layout": kind, "seeds": seeds, "rounds": out_rounds,
             "median": summary, "torch": torch_row, "jax": jax_row,
             "matmul": rows["matmul"][0]}
+
+
+def lockstep_conservative_shares(jax_row: dict, summary: dict) -> dict:
+    """The JAX side's median FLOP/s over the run's highest peak reading (nominal and
+    executed): a round whose reading fell in a slow spell of the machine overstates that
+    round's share, so the lower of this and the median of the rounds' shares is the one a
+    target is judged on."""
+    flops = jax_row["flops_per_step_factor"] * summary["jax_steps_per_s"]
+    executed = jax_row.get("flops_forward_executed", jax_row["flops_forward"])
+    peak = summary["matmul_peak_max"]
+    return {"jax_fraction_of_highest_peak": jax_row["flops_forward"] * flops / peak,
+            "jax_fraction_of_highest_peak_executed": executed * flops / peak}
 
 
 def print_lockstep(res: dict) -> None:

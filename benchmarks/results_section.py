@@ -346,14 +346,31 @@ def _lockstep_targets(ls: dict) -> list[list[str]]:
                  f"{cnn['median']['ratio_vs_torch']:.2f}x ({where(cnn)})" if cnn
                  else "not measured",
                  _speed(cnn["median"]["ratio_vs_torch"] >= 3 if cnn else None)])
-    m = cnn and cnn["median"]
+    m = cnn and {**cnn["median"], **_conservative(cnn)}
+    share = m and min(m["jax_fraction_of_matmul_peak"], m["jax_fraction_of_highest_peak"])
     rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
-                 f"{100 * m['jax_fraction_of_matmul_peak']:.1f}% (nominal FLOPs, median of each "
-                 f"round's share of its own peak reading; the products executed: "
-                 f"{100 * m['jax_fraction_of_matmul_peak_executed']:.1f}%)" if cnn
+                 f"{100 * share:.1f}% (nominal FLOPs, the lower of: the median of each round's "
+                 f"share of its own peak reading, {100 * m['jax_fraction_of_matmul_peak']:.1f}%, "
+                 f"and the median rate over the run's highest reading, "
+                 f"{100 * m['jax_fraction_of_highest_peak']:.1f}%; the products executed: "
+                 f"{100 * m['jax_fraction_of_matmul_peak_executed']:.1f}% / "
+                 f"{100 * m['jax_fraction_of_highest_peak_executed']:.1f}%)" if cnn
                  else "not measured",
-                 _speed(m["jax_fraction_of_matmul_peak"] >= 0.8 if cnn else None)])
+                 _speed(share >= 0.8 if cnn else None)])
     return rows
+
+
+def _conservative(r: dict) -> dict:
+    """A lockstep run's shares of its highest peak reading (computed here for runs that
+    predate them in the JSON; `ppo_throughput.lockstep_conservative_shares`)."""
+    m, j = r["median"], r["jax"]
+    if "jax_fraction_of_highest_peak" in m or "flops_forward" not in j:
+        return {k: m.get(k, m["jax_fraction_of_matmul_peak"]) for k in (
+            "jax_fraction_of_highest_peak", "jax_fraction_of_highest_peak_executed")}
+    flops = j["flops_per_step_factor"] * m["jax_steps_per_s"]
+    executed = j.get("flops_forward_executed", j["flops_forward"])
+    return {"jax_fraction_of_highest_peak": j["flops_forward"] * flops / m["matmul_peak_max"],
+            "jax_fraction_of_highest_peak_executed": executed * flops / m["matmul_peak_max"]}
 
 
 def target_rows(env_t, ppo_t, art_t) -> list[str]:

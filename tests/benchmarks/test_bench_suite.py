@@ -186,10 +186,21 @@ def test_lockstep_medians_decide_the_ppo_targets():
     assert ("compact network, 5 seeds: >= 20x the torch peer | 21.00x (lockstep median of 3 "
             "rounds, jax, 2 pinned processes, 5 seed(s); rounds 19.00-25.00x) | **yes**") in targets
     assert ">= 3x the torch peer | 1.90x (lockstep median of 3 rounds" in targets
-    assert ">= 80% of the matmul peak | 81.0% (nominal FLOPs, median" in targets
+    assert ">= 80% of the matmul peak | 81.0% (nominal FLOPs, the lower of" in targets
     assert targets.count("**no**") == 1  # 3x torch
     assert "In lockstep: `python benchmarks/ppo_throughput.py --lockstep`" in body
     assert "| authors' CNN (paper) | jax, 2 pinned processes | 2 | 3 | 1.90x | 1.80-2.20x |" in body
+    # a round's peak read in a slow spell overstates its share: against the run's highest
+    # reading (2.0e11) 1500 steps/s x 13 x 6.8 MFLOP is 66.3%, the lower one, so no
+    cnn = s["parts"]["ppo"]["lockstep"][1]
+    cnn["median"]["matmul_peak_max"] = 2.0e11
+    cnn["jax"].update(flops_forward=6.8e6, flops_forward_executed=4.2e6, flops_per_step_factor=13)
+    body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
+    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    assert (">= 80% of the matmul peak | 66.3% (nominal FLOPs, the lower of: the median of each "
+            "round's share of its own peak reading, 81.0%, and the median rate over the run's "
+            "highest reading, 66.3%") in targets
+    assert targets.count("**no**") == 2
 
 
 @pytest.mark.timeout(120)
