@@ -16,6 +16,7 @@ from artjax import winograd
 from artjax.config import NetworkConfig
 
 MASKED_LOGIT = -1e9  # finite, so masked entries give exact zeros in softmax and entropy
+CONV_KINDS = ("cnn", "authors_cnn")  # the network kinds that start with convolutions
 
 
 def _dense_init(scale: float):
@@ -216,7 +217,7 @@ class Tower(nn.Module):
         act = nn.tanh if cfg.activation == "tanh" else nn.relu
         x = x.astype(jnp.float32)  # the `objects` features come stored as uint8
         in_blocks = False
-        if cfg.kind in ("cnn", "authors_cnn"):
+        if cfg.kind in CONV_KINDS:
             channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
             for i, c in enumerate(channels):
                 if pooled_layer(cfg, i):

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import PPOConfig
-from artjax.networks import ActorCritic
+from artjax.networks import CONV_KINDS, ActorCritic
 from envs.core import first_half
 
 
@@ -410,7 +410,6 @@ def shuffled_indices(key: jax.Array, n: int) -> jax.Array:
 
 
 AUTO_MICROBATCH = 64
-CONV_KINDS = ("cnn", "authors_cnn")
 
 
 def microbatch_size(cfg: PPOConfig, backend: str | None = None) -> int:

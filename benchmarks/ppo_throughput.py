@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -56,16 +57,38 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> float:
     return matmul_reader(n, repeats)()
 
 
-def add_flop_rates(row: dict, peak: float) -> None:
-    """The row's FLOP/s against the matmul peak: `fraction_of_matmul_peak` from the
-    network's nominal FLOPs (convolutions counted as direct ones, the same for both
-    sides), `..._executed` from the products actually run (fewer where a layer runs by
+def flop_shares(row: dict, steps_per_s: float, peak: float) -> tuple[float, float]:
+    """`(nominal, executed)`: a side's FLOP/s at `steps_per_s` over the matmul `peak`,
+    from the network's nominal FLOPs (convolutions counted as direct ones, the same for
+    both sides) and from the products actually run (fewer where a layer runs by
     Winograd's algorithm; torch runs direct convolutions)."""
-    steps = row["flops_per_step_factor"] * row["steps_per_s"]
-    row["achieved_flops_per_s"] = row["flops_forward"] * steps
-    row["fraction_of_matmul_peak"] = row["achieved_flops_per_s"] / peak
+    forwards = row["flops_per_step_factor"] * steps_per_s
     executed = row.get("flops_forward_executed", row["flops_forward"])
-    row["fraction_of_matmul_peak_executed"] = executed * steps / peak
+    return row["flops_forward"] * forwards / peak, executed * forwards / peak
+
+
+def add_flop_rates(row: dict, peak: float) -> None:
+    """The row's FLOP/s and its `flop_shares` of the matmul peak."""
+    row["achieved_flops_per_s"] = (row["flops_forward"] * row["flops_per_step_factor"]
+                                   * row["steps_per_s"])
+    row["fraction_of_matmul_peak"], row["fraction_of_matmul_peak_executed"] = flop_shares(
+        row, row["steps_per_s"], peak)
+
+
+def split_seeds(seeds: int, parts: int) -> list[int]:
+    """`seeds` over `parts` processes as evenly as possible, the first ones one more."""
+    return [seeds // parts + (i < seeds % parts) for i in range(parts)]
+
+
+def host_devices_env(devices: int) -> dict:
+    """The environment of a child process that should see `devices` host devices (they
+    exist only if XLA hears of them before it starts)."""
+    from artjax import parallel
+
+    env = dict(os.environ)
+    if devices > 1:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {parallel.FLAG}={devices}".strip()
+    return env
 
 
 def network_config(network: str):
@@ -172,7 +195,7 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     cores = sorted(os.sched_getaffinity(0))
     if processes > len(cores):
         raise ValueError(f"--processes {processes}: only {len(cores)} cores to pin them to")
-    shares = [seeds // processes + (i < seeds % processes) for i in range(processes)]
+    shares = split_seeds(seeds, processes)
     procs = []
     for i, share in enumerate(s for s in shares if s):
         cmd = [sys.executable, __file__, "--one", "jax", "--network", network,
@@ -232,17 +255,13 @@ class _Worker:
 
     def __init__(self, one: str, network: str = "objects", seeds: int = 1, devices: int = 1,
                  core: int | None = None):
-        from artjax import parallel
-
-        env = dict(os.environ)
-        if devices > 1:  # host devices exist only if XLA hears of them before it starts
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {parallel.FLAG}={devices}".strip()
         cmd = [sys.executable, __file__, "--one", one, "--serve", "--network", network,
                "--seeds", str(seeds), "--devices", str(devices)]
         pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
         self.name = f"{one} {network} {seeds} seed(s)" + (f" on core {core}" if pin else "")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True, env=env, preexec_fn=pin)
+                                     text=True, env=host_devices_env(devices),
+                                     preexec_fn=pin)
 
     def read(self) -> dict:
         for line in self.proc.stdout:
@@ -293,9 +312,8 @@ def lockstep(network: str, rounds: int, seeds: int | None = None,
     matmul = _start([_Worker("matmul")])
     torch_w = _start([_Worker("torch", network)])
     if kind == "pinned":
-        shares = [seeds // len(cores) + (i < seeds % len(cores)) for i in range(len(cores))]
-        jax_w = _start([_Worker("jax", network, share, 1, core)
-                        for share, core in zip(shares, cores, strict=True) if share])
+        jax_w = _start([_Worker("jax", network, share, 1, core) for share, core in
+                        zip(split_seeds(seeds, len(cores)), cores, strict=True) if share])
     else:
         jax_w = _start([_Worker("jax", network, seeds, devices=seeds)])
     groups = {"matmul": matmul, "torch": torch_w, "jax": jax_w}
@@ -323,17 +341,11 @@ def lockstep(network: str, rounds: int, seeds: int | None = None,
         rd["jax_steps_per_s"] = seeds * batch / max(rd["jax_update_s"])  # the slowest process
         rd["ratio_vs_torch"] = rd["jax_steps_per_s"] / rd["torch_steps_per_s"]
         for side, row in (("torch", torch_row), ("jax", jax_row)):
-            flops = row["flops_per_step_factor"] * rd[f"{side}_steps_per_s"]
-            executed = row.get("flops_forward_executed", row["flops_forward"])
-            rd[f"{side}_fraction_of_matmul_peak"] = row["flops_forward"] * flops / rd["matmul_peak"]
-            rd[f"{side}_fraction_of_matmul_peak_executed"] = executed * flops / rd["matmul_peak"]
+            (rd[f"{side}_fraction_of_matmul_peak"],
+             rd[f"{side}_fraction_of_matmul_peak_executed"]) = flop_shares(
+                row, rd[f"{side}_steps_per_s"], rd["matmul_peak"])
 
-    def median(key):
-        vals = sorted(rd[key] for rd in out_rounds)
-        n = len(vals)
-        return vals[n // 2] if n % 2 else 0.5 * (vals[n // 2 - 1] + vals[n // 2])
-
-    summary = {k: median(k) for k in (
+    summary = {k: statistics.median(rd[k] for rd in out_rounds) for k in (
         "ratio_vs_torch", "torch_steps_per_s", "jax_steps_per_s", "matmul_peak",
         "jax_fraction_of_matmul_peak", "jax_fraction_of_matmul_peak_executed",
         "torch_fraction_of_matmul_peak")}
@@ -351,11 +363,10 @@ def lockstep_conservative_shares(jax_row: dict, summary: dict) -> dict:
     executed): a round whose reading fell in a slow spell of the machine overstates that
     round's share, so the lower of this and the median of the rounds' shares is the one a
     target is judged on."""
-    flops = jax_row["flops_per_step_factor"] * summary["jax_steps_per_s"]
-    executed = jax_row.get("flops_forward_executed", jax_row["flops_forward"])
-    peak = summary["matmul_peak_max"]
-    return {"jax_fraction_of_highest_peak": jax_row["flops_forward"] * flops / peak,
-            "jax_fraction_of_highest_peak_executed": executed * flops / peak}
+    nominal, executed = flop_shares(jax_row, summary["jax_steps_per_s"],
+                                    summary["matmul_peak_max"])
+    return {"jax_fraction_of_highest_peak": nominal,
+            "jax_fraction_of_highest_peak_executed": executed}
 
 
 def print_lockstep(res: dict) -> None:
@@ -417,13 +428,9 @@ def main(argv=None):
         return
 
     def sub(*extra, devices=1):
-        from artjax import parallel
-
-        env = dict(os.environ)
-        if devices > 1:  # host devices exist only if XLA hears of them before it starts
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {parallel.FLAG}={devices}".strip()
         cmd = [sys.executable, __file__, *extra, "--devices", str(devices)]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env).stdout
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                             env=host_devices_env(devices)).stdout
         return json.loads(out.strip().splitlines()[-1])
 
     peak = sub("--one", "matmul")["flops_per_s"]

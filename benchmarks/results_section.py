@@ -13,7 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.ppo_throughput import lockstep_conservative_shares  # noqa: E402
 
 BENCH = Path(__file__).resolve().parent
 BEGIN = "<!-- make bench: begin -->"
@@ -362,15 +367,12 @@ def _lockstep_targets(ls: dict) -> list[list[str]]:
 
 def _conservative(r: dict) -> dict:
     """A lockstep run's shares of its highest peak reading (computed here for runs that
-    predate them in the JSON; `ppo_throughput.lockstep_conservative_shares`)."""
+    predate them in the JSON; where the FLOPs are missing too, the per-round shares)."""
     m, j = r["median"], r["jax"]
     if "jax_fraction_of_highest_peak" in m or "flops_forward" not in j:
         return {k: m.get(k, m["jax_fraction_of_matmul_peak"]) for k in (
             "jax_fraction_of_highest_peak", "jax_fraction_of_highest_peak_executed")}
-    flops = j["flops_per_step_factor"] * m["jax_steps_per_s"]
-    executed = j.get("flops_forward_executed", j["flops_forward"])
-    return {"jax_fraction_of_highest_peak": j["flops_forward"] * flops / m["matmul_peak_max"],
-            "jax_fraction_of_highest_peak_executed": executed * flops / m["matmul_peak_max"]}
+    return lockstep_conservative_shares(j, m)
 
 
 def target_rows(env_t, ppo_t, art_t) -> list[str]:
