@@ -44,8 +44,8 @@ class Conv2x2(nn.Module):
     left to autodiff.
 
     `algorithm="winograd"` computes the same convolution by `artjax.winograd.conv2x2`
-    (F(3x3, 2x2), 2.25x fewer multiply-adds, its own backward pass); equal up to float32
-    rounding."""
+    (F(m x m, 2 x 2), m by `winograd.tile_for`: F(6x6, 2x2) on a 7x7 input, 2.94x fewer
+    multiply-adds; its own backward pass); equal up to float32 rounding."""
 
     features: int
     algorithm: str = "im2col"
@@ -193,13 +193,15 @@ WINOGRAD_MIN_CHANNELS = 64  # measured faster than im2col from here (`conv_algor
 def conv_algorithm(cfg: NetworkConfig, in_shape: tuple[int, ...]) -> str:
     """The algorithm `cfg.conv_algorithm` gives a 2x2 convolution of an input shaped
     `in_shape` (..., H, W, C): `auto` picks Winograd only where it measured faster than
-    im2col on the CPU (RESULTS.md, session 12): whole 3x3 output tiles and at least 64
-    input channels (the authors' CNN's 7x7x64 -> 6x6x128 layer); on its 8x8x32 and
-    17x17x3 layers it was on par or slower."""
+    im2col on the CPU (RESULTS.md, sessions 12 and 17): at least 64 input channels and
+    whole output tiles of `winograd.tile_for`'s m, 3 or 6 (the authors' CNN's 7x7x64 ->
+    6x6x128 layer: one tile of m = 6); on its 8x8x32 and 17x17x3 layers it was on par or
+    slower, and m = 2 (1.78x fewer products) was never measured, so it is left to im2col."""
     if cfg.conv_algorithm != "auto":
         return cfg.conv_algorithm
     wide = in_shape[-1] >= WINOGRAD_MIN_CHANNELS
-    return "winograd" if wide and winograd.divides_output(in_shape) else "im2col"
+    tiled = winograd.tile_for(in_shape) != 2 and winograd.divides_output(in_shape)
+    return "winograd" if wide and tiled else "im2col"
 
 
 class Tower(nn.Module):
@@ -355,7 +357,7 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
                         and conv_algorithm(cfg, (h, w, kernel.shape[-2])) == "winograd")
                 h, w = h - 1, w - 1
                 if wino:
-                    m = winograd.DEFAULT_TILE
+                    m = winograd.tile_for((h + 1, w + 1, kernel.shape[-2]))
                     blocks = -(-h // m) * -(-w // m)
                     total += 2 * blocks * (m + 1) ** 2 * kernel.size // 4
                 else:

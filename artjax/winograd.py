@@ -6,7 +6,8 @@ input/output channel pair instead of 4 m^2: the input tile and the kernel are ca
 into a transformed domain by fixed matrices of small rationals (`_BT`, `_G`), multiplied
 pointwise there (for many channels: one matrix product per transformed point over the
 channels), and carried back (`_AT`). For m = 3 that is 16 products for 9 outputs instead
-of 36, 2.25x fewer multiply-adds; the transforms are additions.
+of 36, 2.25x fewer multiply-adds; for m = 6, 49 for 36 instead of 144, 2.94x fewer. The
+transforms are sums of scaled slices.
 
 Why here: in the authors' 32-64-128 CNN the last convolution (7x7x64 -> 6x6x128) is
 about 70% of the network's arithmetic, and PPO's update runs it forward and backward
@@ -18,11 +19,17 @@ the output transform's adjoint) and the input's gradient is the input transform'
 adjoint applied to the products' other gradient, the tiles' overlap folded back by
 shifted pads.
 
-The result equals the direct convolution up to float32 rounding (the transforms' entries
-are 0, +-1 and +-1/2, exact in binary): relative differences of about 1e-6 measured
-against `Conv2x2`'s im2col product. Points 0, +-1 and infinity (m = 3) or 0, -1 and
-infinity (m = 2): larger m needs points such as +-2 and 1/2 whose powers grow the
-rounding error.
+The result equals the direct convolution up to float32 rounding: relative differences of
+about 1e-6 for m = 2 and 3 (points 0, -1 and infinity; 0, +-1 and infinity: every
+transform entry is 0, +-1 or +-1/2, exact in binary) and about 1e-5 for m = 6 (points 0,
++-1, +-1/2, 2 and infinity: the input and output transforms are still exact dyadic
+rationals, AT's up to 32, and the kernel transform's entries such as 2/45 round once, on
+the kernel); `error_growth` is the bound's factor per tile (9, 9 and 215).
+`tile_for` picks the tile with the fewest products for a shape: m = 6 for the authors'
+7x7 input, one tile and 49 products per channel pair instead of four tiles of 16 (1.31x
+fewer), and no overlapping tiles to fold back in the backward pass. Whole PPO updates of
+the authors' CNN with m = 6 against m = 3 (session 17, one core each, side by side): 1.25x
+faster at 3 seeds vmapped, within 2% at one seed (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -45,9 +52,28 @@ _MATRICES = {
         np.array([[-1, 0], [0.5, 0.5], [0.5, -0.5], [0, 1]], np.float64),
         np.array([[-1, 0, 1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, -1, 0, 1]], np.float64),
     ),
+    # points 0, 1, -1, 1/2, -1/2, 2, infinity (Toom-Cook: AT's columns are the points'
+    # powers, G's rows the points' powers over prod_{q != p} (a_p - a_q), BT's rows the
+    # coefficients of prod_{q != p} (x - a_q); the identity is checked in the tests)
+    6: (
+        np.array([[1, 1, 1, 1, 1, 1, 0],
+                  [0, 1, -1, 1 / 2, -1 / 2, 2, 0],
+                  [0, 1, 1, 1 / 4, 1 / 4, 4, 0],
+                  [0, 1, -1, 1 / 8, -1 / 8, 8, 0],
+                  [0, 1, 1, 1 / 16, 1 / 16, 16, 0],
+                  [0, 1, -1, 1 / 32, -1 / 32, 32, 1]], np.float64),
+        np.array([[-2, 0], [-2 / 3, -2 / 3], [-2 / 9, 2 / 9], [16 / 9, 8 / 9],
+                  [16 / 15, -8 / 15], [2 / 45, 4 / 45], [0, 1]], np.float64),
+        np.array([[-1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1, 0],
+                  [0, 1 / 2, 1 / 4, -9 / 4, -1, 1, 0],
+                  [0, -1 / 2, 3 / 4, 7 / 4, -3, 1, 0],
+                  [0, 1, 3 / 2, -2, -3 / 2, 1, 0],
+                  [0, -1, 5 / 2, 0, -5 / 2, 1, 0],
+                  [0, 1 / 4, 0, -5 / 4, 0, 1, 0],
+                  [0, -1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1]], np.float64),
+    ),
 }
 TILES = tuple(_MATRICES)
-DEFAULT_TILE = 3
 
 
 def _lincomb(coefs: np.ndarray, terms: list[jax.Array]) -> jax.Array:
@@ -63,6 +89,36 @@ def _lincomb(coefs: np.ndarray, terms: list[jax.Array]) -> jax.Array:
     return out
 
 
+def _pass(coefs: np.ndarray, x: jax.Array, axis: int) -> jax.Array:
+    """One separable pass of a 2-D transform: along `axis` of `x`, output r is
+    `_lincomb(coefs[r], x's slices along axis)`, stacked back at `axis`. A 2-D transform is
+    two passes, each written as one array: built as n x n separately stacked entries
+    instead, XLA:CPU fused every entry's whole chain of sums into one concatenation and
+    recomputed the first pass per entry (the m = 6 output transform took 31 ms instead of
+    0.9 ms a minibatch part)."""
+    terms = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+    return jnp.stack([_lincomb(row, terms) for row in coefs], axis=axis)
+
+
+def error_growth(m: int) -> float:
+    """How much F(m x m, 2 x 2) can grow float32 rounding against a direct convolution:
+    the square (one factor per side) of max_i sum_p |AT[i, p]| (|G[p, 0]| + |G[p, 1]|)
+    sum_j |BT[p, j]|, the largest magnitude an output's products and transforms are made
+    of per unit of the input's and kernel's magnitudes. 9 for m = 2 and 3, 215 for m = 6;
+    the tests bound the measured error by eps x this x the magnitudes' direct
+    convolution (measured at most 0.28 of that, every tile)."""
+    at, g, bt = _MATRICES[_tile(m, ())]
+    side = (np.abs(at) @ (np.abs(g).sum(1)[:, None] * np.abs(bt))).max()
+    return float(side**2)
+
+
+def tile_for(shape: tuple[int, ...]) -> int:
+    """The tile m (of `TILES`) with the fewest products for an input shaped (..., H, W, C):
+    (m + 1)^2 per tile, padded tiles included; ties go to the smaller m (less rounding)."""
+    h, w = shape[-3], shape[-2]
+    return min(TILES, key=lambda m: (_grid(h, w, m)[0] * _grid(h, w, m)[1] * (m + 1) ** 2, m))
+
+
 def _grid(h: int, w: int, m: int) -> tuple[int, int]:
     """Tiles along each side for an h x w input (output (h-1) x (w-1), padded up to m's)."""
     return -(-(h - 1) // m), -(-(w - 1) // m)
@@ -76,13 +132,11 @@ def _input_tiles(x: jax.Array, m: int) -> jax.Array:
     th, tw = _grid(h, w, m)
     pad = [(0, 0)] * len(lead) + [(0, th * m + 1 - h), (0, tw * m + 1 - w), (0, 0)]
     x = jnp.pad(x, pad)
-    rows = [x[..., v : v + m * (th - 1) + 1 : m, :, :] for v in range(n)]
-    rows = [_lincomb(bt[u], rows) for u in range(n)]
-    tiles = []
-    for r in rows:
-        cols = [r[..., v : v + m * (tw - 1) + 1 : m, :] for v in range(n)]
-        tiles += [_lincomb(bt[u], cols) for u in range(n)]
-    return jnp.stack(tiles).reshape(n * n, -1, c)
+    # the tiles' rows, then their columns: (n, n, *lead, th, tw, C), strided windows
+    rows = jnp.stack([x[..., v : v + m * (th - 1) + 1 : m, :, :] for v in range(n)])
+    rows = _pass(bt, rows, 0)
+    tiles = jnp.stack([rows[..., v : v + m * (tw - 1) + 1 : m, :] for v in range(n)], axis=1)
+    return _pass(bt, tiles, 1).reshape(n * n, -1, c)
 
 
 def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
@@ -119,15 +173,16 @@ def _untile(y: jax.Array, lead: list[int], th: int, tw: int, h: int, w: int) -> 
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv2x2(x: jax.Array, kernel: jax.Array, m: int = DEFAULT_TILE) -> jax.Array:
+def conv2x2(x: jax.Array, kernel: jax.Array, m: int | None = None) -> jax.Array:
     """VALID 2x2 stride-1 convolution of `x` (..., H, W, C) with `kernel` (2, 2, C, O)
-    by F(m x m, 2 x 2); (..., H-1, W-1, O), no bias. Sides that m does not divide are
-    zero-padded up to whole tiles (the padded outputs are computed and dropped)."""
+    by F(m x m, 2 x 2), m = `tile_for(x.shape)` unless given; (..., H-1, W-1, O), no bias.
+    Sides that m does not divide are zero-padded up to whole tiles (the padded outputs
+    are computed and dropped)."""
     return _forward(x, kernel, m)[0]
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv2x2_blocks(x: jax.Array, kernel: jax.Array, m: int = DEFAULT_TILE) -> jax.Array:
+def conv2x2_blocks(x: jax.Array, kernel: jax.Array, m: int | None = None) -> jax.Array:
     """`conv2x2` with the output left in the algorithm's block layout, (m, m, *lead, th,
     tw, O): `blocks[a, b, ..., t, u, :]` is output pixel (t m + a, u m + b), for inputs
     whose output m divides (`divides_output`). Putting the blocks back in place is a
@@ -138,7 +193,15 @@ def conv2x2_blocks(x: jax.Array, kernel: jax.Array, m: int = DEFAULT_TILE) -> ja
     return _forward_whole_blocks(x, kernel, m)[0]
 
 
+def _tile(m: int | None, shape: tuple[int, ...]) -> int:
+    m = tile_for(shape) if m is None else m
+    if m not in _MATRICES:
+        raise ValueError(f"Winograd tile m={m}: known tiles are {TILES}")
+    return m
+
+
 def _forward_whole_blocks(x, kernel, m):
+    m = _tile(m, x.shape)
     if not divides_output(x.shape, m):
         raise ValueError(f"conv2x2_blocks: an input shaped {x.shape} gives an output that "
                          f"{m} x {m} blocks do not tile; use conv2x2")
@@ -146,6 +209,7 @@ def _forward_whole_blocks(x, kernel, m):
 
 
 def _forward(x, kernel, m):
+    m = _tile(m, x.shape)
     *lead, h, w, _ = x.shape
     th, tw = _grid(h, w, m)
     y, res = _forward_blocks(x, kernel, m)
@@ -153,8 +217,6 @@ def _forward(x, kernel, m):
 
 
 def _forward_blocks(x, kernel, m):
-    if m not in _MATRICES:
-        raise ValueError(f"Winograd tile m={m}: known tiles are {TILES}")
     at, _, _ = _MATRICES[m]
     n = m + 1
     *lead, h, w, _ = x.shape
@@ -162,14 +224,13 @@ def _forward_blocks(x, kernel, m):
     v = _input_tiles(x, m)
     u = _kernel_points(kernel, m)
     prod = jnp.einsum("pbc,pco->pbo", v, u).reshape(n, n, *lead, th, tw, kernel.shape[-1])
-    half = [_lincomb(at[a], [prod[i] for i in range(n)]) for a in range(m)]
-    y = jnp.stack([jnp.stack([_lincomb(at[b], [r[j] for j in range(n)]) for b in range(m)])
-                   for r in half])
+    y = _pass(at, _pass(at, prod, 0), 1)
     return y, (v, u, x.shape)
 
 
 def _backward(m, residuals, dy):
     _, _, x_shape = residuals
+    m = _tile(m, x_shape)
     *lead, h, w, _ = x_shape
     o = dy.shape[-1]
     th, tw = _grid(h, w, m)
@@ -183,6 +244,7 @@ def _backward(m, residuals, dy):
 
 def _backward_blocks(m, residuals, blocks):
     v, u, x_shape = residuals
+    m = _tile(m, x_shape)
     at, _, bt = _MATRICES[m]
     n = m + 1
     *lead, h, w, c = x_shape
@@ -190,16 +252,16 @@ def _backward_blocks(m, residuals, blocks):
     th, tw = _grid(h, w, m)
     k = len(lead)
     # the output transform's adjoint: AT^T dY AT in every tile
-    rows = [_lincomb(at[:, i], [blocks[a] for a in range(m)]) for i in range(n)]
-    dprod = jnp.stack([jnp.stack([_lincomb(at[:, j], [r[b] for b in range(m)]) for j in range(n)])
-                       for r in rows]).reshape(n * n, -1, o)
+    dprod = _pass(at.T, _pass(at.T, blocks, 0), 1).reshape(n * n, -1, o)
     du = jnp.einsum("pbc,pbo->pco", v, dprod).reshape(n, n, c, o)
     dkernel = _kernel_points_adjoint(du, m)
     dv = jnp.einsum("pbo,pco->pbc", dprod, u).reshape(n, n, *lead, th, tw, c)
     # the input transform's adjoint: BT^T dV BT per tile, then the tiles' shared last
     # row/column folded onto the next tile's first (shifted pads on the tile grid)
-    rows = [_lincomb(bt[:, i], [dv[a] for a in range(n)]) for i in range(n)]
-    dtile = [[_lincomb(bt[:, j], [r[b] for b in range(n)]) for j in range(n)] for r in rows]
+    dtile = _pass(bt.T, _pass(bt.T, dv, 0), 1)
+
+    if th == 1 and tw == 1:  # one tile covers the input: nothing overlaps, nothing to fold
+        return _untile(dtile, lead, 1, 1, h, w), dkernel
 
     def shifted(a, dt, ds):  # a[t - dt, s - ds] on a (th + 1, tw + 1) tile grid
         return jnp.pad(a, [(0, 0)] * k + [(dt, 1 - dt), (ds, 1 - ds), (0, 0)])
@@ -208,13 +270,13 @@ def _backward_blocks(m, residuals, blocks):
     for i in range(m):
         row = []
         for j in range(m):
-            e = shifted(dtile[i][j], 0, 0)
+            e = shifted(dtile[i, j], 0, 0)
             if i == 0:
-                e = e + shifted(dtile[m][j], 1, 0)
+                e = e + shifted(dtile[m, j], 1, 0)
             if j == 0:
-                e = e + shifted(dtile[i][m], 0, 1)
+                e = e + shifted(dtile[i, m], 0, 1)
             if i == 0 and j == 0:
-                e = e + shifted(dtile[m][m], 1, 1)
+                e = e + shifted(dtile[m, m], 1, 1)
             row.append(e)
         folded.append(jnp.stack(row))
     dx = _untile(jnp.stack(folded), lead, th + 1, tw + 1, h, w)
@@ -225,8 +287,9 @@ conv2x2.defvjp(_forward, _backward)
 conv2x2_blocks.defvjp(_forward_whole_blocks, _backward_blocks)
 
 
-def divides_output(shape: tuple[int, ...], m: int = DEFAULT_TILE) -> bool:
+def divides_output(shape: tuple[int, ...], m: int | None = None) -> bool:
     """Whether an input of `shape` (..., H, W, C) gives an output tiled by m x m blocks
-    exactly (no padded tiles)."""
+    exactly (no padded tiles); m = `tile_for(shape)` unless given."""
     h, w = shape[-3], shape[-2]
+    m = tile_for(shape) if m is None else m
     return (h - 1) % m == 0 and (w - 1) % m == 0

@@ -8,7 +8,7 @@ apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout
 + 3 x epochs for the update's forward and backward), set
 against this machine's float32 matmul peak measured in the same run: the nominal FLOPs
 (convolutions counted as direct ones) and, for the JAX side, the products it executes
-(fewer: the authors' CNN's last layer runs by Winograd's F(3x3, 2x2), `artjax.winograd`).
+(fewer: the authors' CNN's last layer runs by Winograd's F(6x6, 2x2), `artjax.winograd`).
 
     python benchmarks/ppo_throughput.py                  # both regimes
     python benchmarks/ppo_throughput.py --regimes objects --updates 4
@@ -111,7 +111,7 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
 
     import envs
     from artjax import config as C
-    from artjax import parallel
+    from artjax import parallel, winograd
     from artjax.networks import count_flops
     from artjax.train import make_train
 
@@ -138,6 +138,8 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
            "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
                                                  executed=True),
            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
+           # the tile of the authors' CNN's 7x7x64 layer (results_section reads it)
+           "winograd_tile": winograd.tile_for((7, 7, 64)) if network == "authors_cnn" else None,
            # 1 forward of both towers a rollout step (the actor while acting, the critic
            # after the loop), 3 x epochs for the update's forward and backward; the critic
            # on `final_obs` runs on the truncated entries only (USAR truncates at 500

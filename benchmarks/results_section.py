@@ -152,6 +152,16 @@ def _readings(part: dict) -> str:
             f"{' and '.join(f'{x / 1e9:.0f}' for x in r)})")
 
 
+def _winograd_text(part: dict) -> str:
+    """The Winograd tile the run's CNN rows used for the 7x7x64 layer: rows from before
+    F(6x6, 2x2) (session 17) carry no `winograd_tile` and ran F(3x3, 2x2)."""
+    tiles = {r.get("winograd_tile", 3) for r in part.get("rows", [])
+             if r.get("network") == "authors_cnn" and not r["impl"].startswith("torch")}
+    m = max(tiles) if tiles else 3
+    fewer = 36 * 4 / ((-(-6 // m)) ** 2 * (m + 1) ** 2)  # direct: 4 per output of 6 x 6
+    return f"F({m}x{m}, 2x2), {fewer:.2f}x fewer multiply-adds"
+
+
 def network_label(row: dict) -> str:
     """A PPO row's network: the compact `objects` MLP with its hidden sizes (rows from
     before they were recorded ran the 64x64 one), or the authors' CNN."""
@@ -190,7 +200,7 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
              "`of matmul peak`: the network's nominal FLOPs (convolutions counted as direct "
              "ones, the same for both sides) per second over that peak; `executed`: the "
              "products each side actually runs (the JAX side runs the CNN's 7x7x64 -> "
-             "6x6x128 layer by Winograd's F(3x3, 2x2), 2.25x fewer multiply-adds there).",
+             f"6x6x128 layer by Winograd's {_winograd_text(part)} there).",
              ""]
     lines += _table(["network", "side", "seeds", "devices", "steps/s (all seeds)", "vs torch",
                      "of matmul peak", "executed", "first update", "peak RSS"], rows)

@@ -65,9 +65,9 @@ def test_flop_counts():
     authors_cfg = C.NetworkConfig(kind="authors_cnn", hidden=())
     authors = count_flops(authors_cfg, (17, 17, 3), 7)
     assert 5e6 < authors < 2e7
-    # the auto algorithm runs the 7x7x64 -> 6x6x128 layer as 4 blocks of 16 products
-    # instead of 36 x 4 per channel pair, in both towers
-    saved = 2 * 2 * (36 * 4 - 4 * 16) * 64 * 128
+    # the auto algorithm runs the 7x7x64 -> 6x6x128 layer as one F(6x6, 2x2) tile of 49
+    # products instead of 36 x 4 per channel pair, in both towers
+    saved = 2 * 2 * (36 * 4 - 49) * 64 * 128
     assert count_flops(authors_cfg, (17, 17, 3), 7, executed=True) == authors - saved
     im2col = C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm="im2col")
     assert count_flops(im2col, (17, 17, 3), 7, executed=True) == authors

@@ -1,5 +1,6 @@
 """Winograd F(m x m, 2 x 2) convolutions: values and hand-written gradients against the
-direct (im2col) convolution, on tiled and padded sides, several leading axes, under vmap."""
+direct (im2col) convolution, on tiled and padded sides, several leading axes, under vmap;
+the transforms' exact identity and the tile chosen per shape."""
 
 import jax
 import jax.numpy as jnp
@@ -18,21 +19,58 @@ def direct(x, kernel):
 
 
 @pytest.mark.parametrize("m", winograd.TILES)
-@pytest.mark.parametrize("shape", [(2, 7, 7, 5), (3, 8, 6, 4), (2, 2, 10, 9, 3), (4, 2, 2, 6)])
+def test_transforms_are_an_exact_minimal_filtering(m):
+    """Toom-Cook's identity in float64: sum_p AT[i, p] G[p, k] BT[p, j] = [j == i + k], so
+    output i of a tile is sum_k g[k] d[i + k] exactly, before float32 rounding."""
+    at, g, bt = winograd._MATRICES[m]
+    assert at.shape == (m, m + 1) and g.shape == (m + 1, 2) and bt.shape == (m + 1, m + 1)
+    identity = np.einsum("ip,pk,pj->ikj", at, g, bt)
+    want = np.array([[[float(j == i + k) for j in range(m + 1)] for k in range(2)]
+                     for i in range(m)])
+    np.testing.assert_allclose(identity, want, atol=1e-12)
+
+
+def rounding_bound(m, scale):
+    """A first-order bound on the float32 rounding of F(m x m, 2 x 2): eps x the
+    transforms' growth (`winograd.error_growth`, 9 for m = 2 and 3, 215 for m = 6) x the
+    largest |x| * |k| sum a result is made of (the direct convolution of the magnitudes).
+    Measured over 60 random cases per tile (session 17): at most 0.28 of it, every tile,
+    values and both gradients."""
+    return np.finfo(np.float32).eps * winograd.error_growth(m) * float(jnp.max(scale))
+
+
+@pytest.mark.parametrize("m", winograd.TILES)
+@pytest.mark.parametrize("shape", [(2, 7, 7, 5), (3, 8, 6, 4), (2, 2, 10, 9, 3), (4, 2, 2, 6),
+                                   (3, 7, 7, 64)])
 def test_values_and_gradients_equal_the_direct_convolution(m, shape):
+    """Within the rounding bound of every tile, on whole, padded and partly padded tiles."""
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(sum(shape) + m), 3)
     x = jax.random.normal(k1, shape)
     kernel = jax.random.normal(k2, (2, 2, shape[-1], 6))
     y = winograd.conv2x2(x, kernel, m)
     ref = direct(x, kernel)
     assert y.shape == (*shape[:-3], shape[-3] - 1, shape[-2] - 1, 6)
-    np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-5)
+    bound = rounding_bound(m, direct(jnp.abs(x), jnp.abs(kernel)))
+    np.testing.assert_allclose(y, ref, rtol=0, atol=bound)
     cot = jax.random.normal(k3, ref.shape)
     ours = jax.jit(jax.grad(lambda x, k: jnp.sum(winograd.conv2x2(x, k, m) * cot),
                             argnums=(0, 1)))(x, kernel)
     theirs = jax.grad(lambda x, k: jnp.sum(direct(x, k) * cot), argnums=(0, 1))(x, kernel)
-    for a, b in zip(ours, theirs, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+    scales = jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(cot)),
+                      argnums=(0, 1))(jnp.abs(x), jnp.abs(kernel))
+    for a, b, scale in zip(ours, theirs, scales, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=rounding_bound(m, scale))
+
+
+def test_tile_for_picks_the_fewest_products():
+    """(m + 1)^2 products per tile, padded tiles counted, ties to the smaller m: the
+    authors' 7x7 input is one F(6x6) tile (49, not 4 x 16 = 64 for m = 3 or 9 x 9 = 81 for
+    m = 2); 5x5 is 4 tiles of m = 2 (36; m = 3 needs 4 x 16 = 64, m = 6 one padded 49);
+    10x10 is 9 tiles of m = 3 (144; m = 6: 4 x 49 = 196)."""
+    assert winograd.tile_for((256, 7, 7, 64)) == 6
+    assert winograd.tile_for((5, 5, 3)) == 2
+    assert winograd.tile_for((2, 10, 10, 3)) == 3
+    assert winograd.tile_for((8, 8, 3)) == 2  # 16 x 9 = 9 x 16 = 144: the tie to m = 2
 
 
 def test_under_vmap_each_member_is_as_alone():
@@ -44,22 +82,30 @@ def test_under_vmap_each_member_is_as_alone():
     def member(x, k, c):
         return jax.grad(lambda x, k: jnp.sum(winograd.conv2x2(x, k) * c), argnums=(0, 1))(x, k)
 
+    def magnitudes(x, k, c):  # the rounding bound's scale of each gradient
+        return jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(c)),
+                        argnums=(0, 1))(jnp.abs(x), jnp.abs(k))
+
+    m = winograd.tile_for(x.shape[1:])
+    assert m == 6
     batched = jax.jit(jax.vmap(member))(x, kernels, cot)
     for i in range(3):
-        alone = member(x[i], kernels[i], cot[i])
-        for a, b in zip(batched, alone, strict=True):
-            np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-5)
+        alone = member(x[i], kernels[i], cot[i])  # op by op: its own rounding
+        scales = magnitudes(x[i], kernels[i], cot[i])
+        for a, b, scale in zip(batched, alone, scales, strict=True):
+            # each within the bound of the exact gradient, so within twice it of the other
+            np.testing.assert_allclose(a[i], b, rtol=0, atol=2 * rounding_bound(m, scale))
 
 
 def test_blocks_are_the_output_in_block_layout():
     """`conv2x2_blocks` gives `conv2x2`'s output as (m, m, ..., th, tw, O) blocks, pixel
     (t m + a, u m + b) at [a, b, ..., t, u], and takes its gradient in that layout; under
     vmap too. Sides m does not divide are refused (the blocks would need cropping)."""
-    m = winograd.DEFAULT_TILE
+    m = 3
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(11), 3)
     x = jax.random.normal(k1, (2, 3, 7, 10, 4))  # output 6 x 9: 2 x 3 blocks of 3 x 3
     kernel = jax.random.normal(k2, (2, 2, 4, 5))
-    y = winograd.conv2x2(x, kernel)
+    y = winograd.conv2x2(x, kernel, m)
 
     def to_blocks(y):  # (..., th m, tw m, O) -> (m, m, ..., th, tw, O)
         *lead, h, w, o = y.shape
@@ -67,13 +113,13 @@ def test_blocks_are_the_output_in_block_layout():
         k = len(lead)
         return y.transpose(k + 1, k + 3, *range(k), k, k + 2, k + 4)
 
-    blocks = jax.jit(winograd.conv2x2_blocks)(x, kernel)
+    blocks = jax.jit(winograd.conv2x2_blocks, static_argnums=2)(x, kernel, m)
     assert blocks.shape == (m, m, 2, 3, 2, 3, 5)
     np.testing.assert_allclose(blocks, to_blocks(y), rtol=1e-6, atol=1e-6)
     cot = jax.random.normal(k3, y.shape)
 
     def member(x, k, c):
-        return jax.grad(lambda x, k: jnp.sum(winograd.conv2x2_blocks(x, k) * to_blocks(c)),
+        return jax.grad(lambda x, k: jnp.sum(winograd.conv2x2_blocks(x, k, m) * to_blocks(c)),
                         argnums=(0, 1))(x, k)
 
     ours = jax.jit(member)(x, kernel, cot)
@@ -85,7 +131,29 @@ def test_blocks_are_the_output_in_block_layout():
         alone = member(x[i], kernel, cot[i])
         np.testing.assert_allclose(batched[0][i], alone[0], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="do not tile"):
-        winograd.conv2x2_blocks(jnp.zeros((1, 8, 7, 4)), kernel)
+        winograd.conv2x2_blocks(jnp.zeros((1, 8, 7, 4)), kernel, m)
+
+
+def test_one_tile_blocks_and_their_gradient():
+    """The authors' layer: a 7x7 input is one F(6x6) tile, whose backward pass has no
+    overlap to fold; blocks (6, 6, ..., 1, 1, O), gradients as the direct convolution's."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(12), 3)
+    x = jax.random.normal(k1, (4, 7, 7, 8))
+    kernel = jax.random.normal(k2, (2, 2, 8, 5))
+    blocks = winograd.conv2x2_blocks(x, kernel)
+    assert blocks.shape == (6, 6, 4, 1, 1, 5)
+    ref = direct(x, kernel)
+    np.testing.assert_allclose(blocks[:, :, :, 0, 0].transpose(2, 0, 1, 3), ref,
+                               rtol=0, atol=rounding_bound(6, direct(jnp.abs(x), jnp.abs(kernel))))
+    cot = jax.random.normal(k3, blocks.shape)
+    ours = jax.grad(lambda x, k: jnp.sum(winograd.conv2x2_blocks(x, k) * cot),
+                    argnums=(0, 1))(x, kernel)
+    ref_cot = cot[:, :, :, 0, 0].transpose(2, 0, 1, 3)
+    theirs = jax.grad(lambda x, k: jnp.sum(direct(x, k) * ref_cot), argnums=(0, 1))(x, kernel)
+    scales = jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(ref_cot)),
+                      argnums=(0, 1))(jnp.abs(x), jnp.abs(kernel))
+    for a, b, scale in zip(ours, theirs, scales, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=rounding_bound(6, scale))
 
 
 def test_unknown_tile_is_refused():
@@ -94,6 +162,8 @@ def test_unknown_tile_is_refused():
 
 
 def test_divides_output():
-    assert winograd.divides_output((9, 7, 7, 64))
+    assert winograd.divides_output((9, 7, 7, 64))  # m = 6 by default
+    assert winograd.divides_output((9, 7, 7, 64), m=3)
     assert not winograd.divides_output((9, 8, 8, 64))
     assert winograd.divides_output((5, 5, 64), m=2)
+    assert not winograd.divides_output((9, 9, 9, 64), m=6)
