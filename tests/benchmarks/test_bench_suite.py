@@ -280,3 +280,12 @@ def test_quick_suite_writes_json_and_a_well_formed_section(tmp_path):
     text = results.read_text()
     check_section(text, parts=ok)
     assert "Old analysis." in text and "--quick" in text
+
+
+def test_the_winograd_text_follows_the_rows_tile():
+    """Rows from before F(6x6, 2x2) carry no tile and ran F(3x3, 2x2)."""
+    old = {"rows": [{"impl": "jax", "network": "authors_cnn"}]}
+    new = {"rows": [{"impl": "torch", "network": "authors_cnn"},
+                    {"impl": "jax", "network": "authors_cnn", "winograd_tile": 6}]}
+    assert rs._winograd_text(old) == "F(3x3, 2x2), 2.25x fewer multiply-adds"
+    assert rs._winograd_text(new) == "F(6x6, 2x2), 2.94x fewer multiply-adds"

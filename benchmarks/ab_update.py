@@ -1,0 +1,105 @@
+"""Whole PPO updates of two checkouts side by side: a code change's before / after.
+
+Each round starts one process per checkout at once, each pinned to a core of its own
+(so each runs XLA single-threaded, as the CNN regime's pinned layout does), and swaps the
+cores every round: a shared machine's speed wanders by up to 2x within minutes, so the
+two sides of a round see one machine state, and a slow core cannot favour one side. Each
+process compiles (its first update, not timed), then times `--updates` updates; a round's
+ratio is the before process's median over the after one's.
+
+    git worktree add /tmp/before HEAD~1
+    python benchmarks/ab_update.py --before /tmp/before --after . --seeds 3 --rounds 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+
+def one(checkout: str, network: str, seeds: int, updates: int) -> dict:
+    """In this process: `seeds` seeds of `checkout`'s trainer (its `artjax` and its
+    `ppo_throughput.jax_updater`), one compiling update then `updates` timed ones."""
+    root = str(Path(checkout).resolve())
+    sys.path[:0] = [root, os.path.join(root, "benchmarks")]
+    import ppo_throughput
+
+    _, update = ppo_throughput.jax_updater(network, seeds)
+    first = update()
+    return {"checkout": root, "first_update_s": first,
+            "update_s": [update() for _ in range(updates)]}
+
+
+def summarize(rounds: list[dict]) -> dict:
+    """Per round the two sides' median update times and before / after; their medians."""
+    per = []
+    for r in rounds:
+        b, a = statistics.median(r["before"]["update_s"]), statistics.median(r["after"]["update_s"])
+        per.append({"before_s": b, "after_s": a, "speedup": b / a, "cores": r["cores"]})
+    return {"rounds": per,
+            "before_s": statistics.median(p["before_s"] for p in per),
+            "after_s": statistics.median(p["after_s"] for p in per),
+            "speedup": statistics.median(p["speedup"] for p in per)}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--before", help="checkout of the code before the change (required)")
+    ap.add_argument("--after", help="checkout of the code after it (required)")
+    ap.add_argument("--network", default="authors_cnn", choices=("authors_cnn", "objects"))
+    ap.add_argument("--seeds", type=int, default=1, help="seeds vmapped in each process")
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--updates", type=int, default=3, help="timed updates per process")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(one(args.one, args.network, args.seeds, args.updates)))
+        return
+    for name in ("before", "after"):
+        side = getattr(args, name)
+        if side is None:
+            ap.error(f"--{name} is required: the checkout of the code {name} the change")
+        if not (Path(side) / "benchmarks" / "ppo_throughput.py").is_file():
+            raise SystemExit(f"--before/--after {side}: not an artjax checkout "
+                             "(no benchmarks/ppo_throughput.py)")
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        raise SystemExit("ab_update needs 2 cores: one per side")
+    rounds = []
+    for r in range(args.rounds):
+        pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
+        procs = {}
+        for side, core in zip(("before", "after"), pair, strict=True):
+            cmd = [sys.executable, __file__, "--one", getattr(args, side), "--network",
+                   args.network, "--seeds", str(args.seeds), "--updates", str(args.updates)]
+            procs[side] = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, text=True,
+                preexec_fn=lambda core=core: os.sched_setaffinity(0, {core}))
+        out = {}
+        for side, proc in procs.items():
+            text, _ = proc.communicate()
+            if proc.returncode:
+                raise SystemExit(f"round {r + 1}: the {side} process exited {proc.returncode}")
+            out[side] = json.loads(text.strip().splitlines()[-1])
+        rounds.append({**out, "cores": {"before": pair[0], "after": pair[1]}})
+        s = summarize(rounds[-1:])
+        print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
+              f"update, {s['speedup']:.3f}x", flush=True)
+    res = {"network": args.network, "seeds": args.seeds, **summarize(rounds),
+           "raw": rounds}
+    print(f"median over {args.rounds} rounds: before {res['before_s']:.2f} s, after "
+          f"{res['after_s']:.2f} s, {res['speedup']:.3f}x "
+          f"(rounds {min(p['speedup'] for p in res['rounds']):.3f}-"
+          f"{max(p['speedup'] for p in res['rounds']):.3f}x)")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
