@@ -116,7 +116,7 @@ def tile_for(shape: tuple[int, ...]) -> int:
     """The tile m (of `TILES`) with the fewest products for an input shaped (..., H, W, C):
     (m + 1)^2 per tile, padded tiles included; ties go to the smaller m (less rounding)."""
     h, w = shape[-3], shape[-2]
-    return min(TILES, key=lambda m: (_grid(h, w, m)[0] * _grid(h, w, m)[1] * (m + 1) ** 2, m))
+    return min(TILES, key=lambda m: (np.prod(_grid(h, w, m)) * (m + 1) ** 2, m))
 
 
 def _grid(h: int, w: int, m: int) -> tuple[int, int]:
@@ -291,5 +291,5 @@ def divides_output(shape: tuple[int, ...], m: int | None = None) -> bool:
     """Whether an input of `shape` (..., H, W, C) gives an output tiled by m x m blocks
     exactly (no padded tiles); m = `tile_for(shape)` unless given."""
     h, w = shape[-3], shape[-2]
-    m = tile_for(shape) if m is None else m
+    m = _tile(m, shape)
     return (h - 1) % m == 0 and (w - 1) % m == 0

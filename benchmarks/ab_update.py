@@ -17,22 +17,20 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 def one(checkout: str, network: str, seeds: int, updates: int) -> dict:
-    """In this process: `seeds` seeds of `checkout`'s trainer (its `artjax` and its
-    `ppo_throughput.jax_updater`), one compiling update then `updates` timed ones."""
+    """In this process: `checkout`'s own `ppo_throughput.one_jax` (its `artjax`), one
+    compiling update then `updates` timed ones."""
     root = str(Path(checkout).resolve())
     sys.path[:0] = [root, os.path.join(root, "benchmarks")]
-    import ppo_throughput
+    import ppo_throughput as theirs
 
-    _, update = ppo_throughput.jax_updater(network, seeds)
-    first = update()
-    return {"checkout": root, "first_update_s": first,
-            "update_s": [update() for _ in range(updates)]}
+    return {"checkout": root, **theirs.one_jax(network, seeds, updates)}
 
 
 def summarize(rounds: list[dict]) -> dict:
@@ -61,6 +59,10 @@ def main(argv=None) -> None:
     if args.one:
         print(json.dumps(one(args.one, args.network, args.seeds, args.updates)))
         return
+    # the driver's helper from this checkout; imported here, not in the `--one` processes,
+    # whose `ppo_throughput` (and `artjax`) must be their own checkout's
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.ppo_throughput import pinned_popen
     for name in ("before", "after"):
         side = getattr(args, name)
         if side is None:
@@ -78,9 +80,7 @@ def main(argv=None) -> None:
         for side, core in zip(("before", "after"), pair, strict=True):
             cmd = [sys.executable, __file__, "--one", getattr(args, side), "--network",
                    args.network, "--seeds", str(args.seeds), "--updates", str(args.updates)]
-            procs[side] = subprocess.Popen(
-                cmd, stdout=subprocess.PIPE, text=True,
-                preexec_fn=lambda core=core: os.sched_setaffinity(0, {core}))
+            procs[side] = pinned_popen(cmd, core)
         out = {}
         for side, proc in procs.items():
             text, _ = proc.communicate()

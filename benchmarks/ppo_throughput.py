@@ -183,6 +183,13 @@ def one_torch(network: str, updates: int) -> dict:
             "first_update_s": None, "update_s": times}
 
 
+def pinned_popen(cmd: list[str], core: int | None, **kwargs) -> subprocess.Popen:
+    """`cmd` started with its stdout piped, pinned to `core` (unless None) before it
+    starts, so that XLA sizes its thread pool from the one-core affinity mask."""
+    pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, preexec_fn=pin, **kwargs)
+
+
 def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     """The seeds split over `processes` JAX processes run at once, each pinned to a core
     of its own before JAX starts (XLA sizes its thread pool from the affinity mask, so
@@ -202,9 +209,7 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     for i, share in enumerate(s for s in shares if s):
         cmd = [sys.executable, __file__, "--one", "jax", "--network", network,
                "--seeds", str(share), "--updates", str(updates)]
-        procs.append(subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, text=True,
-            preexec_fn=lambda core=cores[i]: os.sched_setaffinity(0, {core})))
+        procs.append(pinned_popen(cmd, cores[i]))
     rows = []
     for proc in procs:
         out, _ = proc.communicate()
@@ -259,11 +264,10 @@ class _Worker:
                  core: int | None = None):
         cmd = [sys.executable, __file__, "--one", one, "--serve", "--network", network,
                "--seeds", str(seeds), "--devices", str(devices)]
-        pin = None if core is None else (lambda: os.sched_setaffinity(0, {core}))
-        self.name = f"{one} {network} {seeds} seed(s)" + (f" on core {core}" if pin else "")
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True, env=host_devices_env(devices),
-                                     preexec_fn=pin)
+        self.name = (f"{one} {network} {seeds} seed(s)"
+                     + ("" if core is None else f" on core {core}"))
+        self.proc = pinned_popen(cmd, core, stdin=subprocess.PIPE,
+                                 env=host_devices_env(devices))
 
     def read(self) -> dict:
         for line in self.proc.stdout:
