@@ -229,10 +229,11 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
 
 # --- lockstep: the rows timed in turn, update by update, in one run ------------------------
 PROTOCOL = "@lockstep "
-# The layout of each regime's JAX side in `--lockstep`: its best in the separate rows
-# (RESULTS.md): the CNN's 2 seeds in 2 processes pinned to a core each; the compact
-# network's 5 seeds over 5 host devices in one process.
-LOCKSTEP_LAYOUT = {"authors_cnn": ("pinned", 2), "objects": ("devices", 5)}
+# The layout of each regime's JAX side in `--lockstep`, at issue 9's 5 seeds: its best
+# measured (RESULTS.md), for both the seeds over 5 host devices in one process. For the CNN
+# that is 1.22-1.37x faster than 3 + 2 seeds in two pinned processes (whose 2-seed core
+# idles a third of each update; session 18); sessions 15-17 read the CNN at 2 seeds, 1 + 1.
+LOCKSTEP_LAYOUT = {"authors_cnn": ("devices", 5), "objects": ("devices", 5)}
 
 
 def _emit(obj: dict) -> None:

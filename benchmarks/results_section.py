@@ -357,13 +357,17 @@ def _lockstep_targets(ls: dict) -> list[list[str]]:
     rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
                  f"{c5['median']['ratio_vs_torch']:.2f}x ({where(c5)})" if five else "not measured",
                  _speed(c5["median"]["ratio_vs_torch"] >= 20 if five else None)])
-    rows.append(["PPO, paper-sized network: >= 3x the torch peer",
+    # The targets are at 5 seeds; a run read at another count (sessions 15-17: 2)
+    # is shown, not judged.
+    off = cnn is not None and cnn["seeds"] != 5
+    unjudged = f"not judged (read at {cnn['seeds']} seeds, not 5)" if off else None
+    rows.append(["PPO, paper-sized network, 5 seeds: >= 3x the torch peer",
                  f"{cnn['median']['ratio_vs_torch']:.2f}x ({where(cnn)})" if cnn
                  else "not measured",
-                 _speed(cnn["median"]["ratio_vs_torch"] >= 3 if cnn else None)])
+                 unjudged or _speed(cnn["median"]["ratio_vs_torch"] >= 3 if cnn else None)])
     m = cnn and {**cnn["median"], **_conservative(cnn)}
     share = m and min(m["jax_fraction_of_matmul_peak"], m["jax_fraction_of_highest_peak"])
-    rows.append(["PPO, paper-sized network: >= 80% of the matmul peak",
+    rows.append(["PPO, paper-sized network, 5 seeds: >= 80% of the matmul peak",
                  f"{100 * share:.1f}% (nominal FLOPs, the lower of: the median of each round's "
                  f"share of its own peak reading, {100 * m['jax_fraction_of_matmul_peak']:.1f}%, "
                  f"and the median rate over the run's highest reading, "
@@ -371,7 +375,7 @@ def _lockstep_targets(ls: dict) -> list[list[str]]:
                  f"{100 * m['jax_fraction_of_matmul_peak_executed']:.1f}% / "
                  f"{100 * m['jax_fraction_of_highest_peak_executed']:.1f}%)" if cnn
                  else "not measured",
-                 _speed(share >= 0.8 if cnn else None)])
+                 unjudged or _speed(share >= 0.8 if cnn else None)])
     return rows
 
 

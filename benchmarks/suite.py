@@ -156,7 +156,7 @@ class Suite:
                 ("objects", "jax", 5, 2), ("objects", "jax", 5, 5)]
         plan += [("objects", "pinned", 5, 1)] if two_cores else []
         plan += [("authors_cnn", "torch", 1, 1), ("authors_cnn", "jax", 1, 1),
-                 ("authors_cnn", "jax", 2, 2)]
+                 ("authors_cnn", "jax", 2, 2), ("authors_cnn", "jax", 5, 5)]
         plan += [("authors_cnn", "pinned", 2, 1)] if two_cores else []
         return plan
 
@@ -322,6 +322,27 @@ def _number(cell: str, percent: bool = False):
     return value / 100 if percent else value
 
 
+def merged(base: dict, rerun: dict, note: str) -> dict:
+    """`base` (a whole suite run) with `rerun`'s parts in place of its own, their errors
+    replacing theirs, and a sentence added to the machine note: which parts were rerun,
+    when, the load average then, and `note`. The machine and date stay `base`'s."""
+    out = {**base, "parts": {**base["parts"], **rerun["parts"]}}
+    names = list(dict.fromkeys([*rerun["parts"], *(k.split("/")[0] for k in rerun["errors"])]))
+    out["errors"] = {k: v for k, v in base.get("errors", {}).items()
+                     if k.split("/")[0] not in names}
+    out["errors"].update(rerun["errors"])
+    m = rerun["machine"]
+    said = (f"The {' and '.join(names)} part{'s' if len(names) > 1 else ''} "
+            f"{'are reruns' if len(names) > 1 else 'is a rerun'} on the same machine, merged "
+            f"in: {m['date']} (load average {m['load_average_start']:.1f} / "
+            f"{m['load_average_end']:.1f} at its start / end)"
+            + (f"; failed: {', '.join(rerun['errors'])}" if rerun["errors"] else "")
+            + (f"; {note}" if note else "") + ".")
+    out["machine"] = {**base["machine"],
+                      "note": " ".join(x for x in (base["machine"].get("note", ""), said) if x)}
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: tiny sizes, 1 repeat")
@@ -331,6 +352,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=BENCH / "suite.json")
     ap.add_argument("--logs", help="folder for each benchmark's output (default: a temp dir)")
     ap.add_argument("--note", default="", help="a line about the machine's state")
+    ap.add_argument("--merge", action="store_true",
+                    help="with --only: put the rerun parts into the existing --out file, "
+                         "keeping its other parts, and add to its note which parts were "
+                         "rerun, when, and --note")
     args = ap.parse_args(argv)
     if args.repeats is None:
         args.repeats = 1 if args.quick else 3
@@ -338,9 +363,23 @@ def main(argv=None) -> dict:
         ap.error("--repeats: at least 3 outside --quick (medians of 3 or more)")
     if args.only and set(args.only.split(",")) - set(PARTS):
         ap.error(f"--only: parts are {', '.join(PARTS)}")
+    base = None
+    if args.merge:  # read and checked before anything runs: a bad file loses no run's time
+        if not args.only:
+            ap.error("--merge: name the parts to rerun with --only")
+        try:
+            base = json.loads(args.out.read_text())
+            if not (isinstance(base, dict) and isinstance(base.get("parts"), dict)
+                    and isinstance(base.get("machine"), dict)):
+                raise ValueError("no 'parts' and 'machine'")
+        except (OSError, ValueError) as e:
+            ap.error(f"--merge: {args.out} is not a suite file to merge into ({e}); "
+                     "run the whole suite first, or leave out --merge")
     t0 = time.perf_counter()
     result = Suite(args).run_all()
     result["wall_s"] = time.perf_counter() - t0
+    if base is not None:
+        result = merged(base, result, args.note)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out} ({result['wall_s']:.0f} s"

@@ -179,7 +179,7 @@ def test_lockstep_medians_decide_the_ppo_targets():
     s["parts"]["ppo"]["lockstep_command"] = "python benchmarks/ppo_throughput.py --lockstep"
     s["parts"]["ppo"]["lockstep"] = [
         _lockstep("objects", 5, [21.0, 25.0, 19.0], [0.3, 0.3, 0.3]),
-        _lockstep("authors_cnn", 2, [1.8, 2.2, 1.9], [0.79, 0.85, 0.81]),
+        _lockstep("authors_cnn", 5, [1.8, 2.2, 1.9], [0.79, 0.85, 0.81]),
     ]
     body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
     targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
@@ -189,7 +189,7 @@ def test_lockstep_medians_decide_the_ppo_targets():
     assert ">= 80% of the matmul peak | 81.0% (nominal FLOPs, the lower of" in targets
     assert targets.count("**no**") == 1  # 3x torch
     assert "In lockstep: `python benchmarks/ppo_throughput.py --lockstep`" in body
-    assert "| authors' CNN (paper) | jax, 2 pinned processes | 2 | 3 | 1.90x | 1.80-2.20x |" in body
+    assert "| authors' CNN (paper) | jax, 2 pinned processes | 5 | 3 | 1.90x | 1.80-2.20x |" in body
     # a round's peak read in a slow spell overstates its share: against the run's highest
     # reading (2.0e11) 1500 steps/s x 13 x 6.8 MFLOP is 66.3%, the lower one, so no
     cnn = s["parts"]["ppo"]["lockstep"][1]
@@ -201,6 +201,60 @@ def test_lockstep_medians_decide_the_ppo_targets():
             "round's share of its own peak reading, 81.0%, and the median rate over the run's "
             "highest reading, 66.3%") in targets
     assert targets.count("**no**") == 2
+    # the issue's targets are at 5 seeds: a run read at 2 (sessions 15-17) is shown, not judged
+    cnn["seeds"] = 2
+    body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
+    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    assert ("5 seeds: >= 3x the torch peer | 1.90x (lockstep median of 3 rounds, jax, 2 pinned "
+            "processes, 2 seed(s); rounds 1.80-2.20x) | not judged (read at 2 seeds, not 5) |"
+            ) in targets
+    assert targets.count("not judged (read at 2 seeds, not 5)") == 2
+    assert targets.count("**no**") == 0
+
+
+def _suite_file(parts: dict, errors: dict, note: str = "") -> dict:
+    return {"suite": "benchmarks/suite.py", "parts": parts, "errors": errors,
+            "machine": {"cpu": "X", "date": "2026-12-21T10:00:00", "note": note,
+                        "load_average_start": 0.5, "load_average_end": 1.5}}
+
+
+@pytest.mark.timeout(60)
+def test_merge_replaces_the_rerun_parts_and_says_so():
+    base = _suite_file({"env": {"e": 1}, "ppo": {"p": 1}, "art": {"a": 1}},
+                       {"art/usar": "boom", "ppo": "old failure"}, note="first run")
+    rerun = _suite_file({"ppo": {"p": 2}}, {}, note="ignored")
+    rerun["machine"].update(date="2026-12-21T15:00:00", load_average_start=1.0,
+                            load_average_end=1.8)
+    out = suite.merged(base, rerun, "after the change")
+    assert out["parts"] == {"env": {"e": 1}, "ppo": {"p": 2}, "art": {"a": 1}}
+    assert out["errors"] == {"art/usar": "boom"}  # the rerun part's old error is gone
+    assert out["machine"]["date"] == "2026-12-21T10:00:00" and out["machine"]["cpu"] == "X"
+    assert out["machine"]["note"] == (
+        "first run The ppo part is a rerun on the same machine, merged in: 2026-12-21T15:00:00 "
+        "(load average 1.0 / 1.8 at its start / end); after the change.")
+    # a rerun part that failed keeps the base's data and records its failure
+    out = suite.merged(base, _suite_file({}, {"art/pacman": "new"}), "")
+    assert out["parts"]["art"] == {"a": 1} and out["errors"] == {"ppo": "old failure",
+                                                               "art/pacman": "new"}
+    assert out["machine"]["note"].endswith("at its start / end); failed: art/pacman.")
+    assert base["parts"]["ppo"] == {"p": 1}  # the base itself is left as it was
+
+
+@pytest.mark.timeout(60)
+def test_merge_refuses_before_running_anything(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        suite.main(["--merge", "--out", str(tmp_path / "suite.json")])
+    assert "--merge: name the parts to rerun with --only" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text("[1, 2]")
+    with pytest.raises(SystemExit):
+        suite.main(["--merge", "--only", "ppo", "--out", str(bad)])
+    err = capsys.readouterr().err
+    assert f"--merge: {bad} is not a suite file to merge into" in err
+    assert bad.read_text() == "[1, 2]"
+    with pytest.raises(SystemExit):
+        suite.main(["--merge", "--only", "ppo", "--out", str(tmp_path / "missing.json")])
+    assert "run the whole suite first, or leave out --merge" in capsys.readouterr().err
 
 
 @pytest.mark.timeout(120)
