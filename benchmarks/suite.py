@@ -338,8 +338,9 @@ def merged(base: dict, rerun: dict, note: str) -> dict:
             f"{m['load_average_end']:.1f} at its start / end)"
             + (f"; failed: {', '.join(rerun['errors'])}" if rerun["errors"] else "")
             + (f"; {note}" if note else "") + ".")
-    out["machine"] = {**base["machine"],
-                      "note": " ".join(x for x in (base["machine"].get("note", ""), said) if x)}
+    before = base["machine"].get("note", "").rstrip()
+    before += "." if before and not before.endswith(".") else ""
+    out["machine"] = {**base["machine"], "note": " ".join(x for x in (before, said) if x)}
     return out
 
 
@@ -377,12 +378,12 @@ def main(argv=None) -> dict:
                      "run the whole suite first, or leave out --merge")
     t0 = time.perf_counter()
     result = Suite(args).run_all()
-    result["wall_s"] = time.perf_counter() - t0
-    if base is not None:
+    result["wall_s"] = wall = time.perf_counter() - t0
+    if base is not None:  # the merged file keeps the whole run's wall time
         result = merged(base, result, args.note)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out} ({result['wall_s']:.0f} s"
+    print(f"wrote {args.out} ({wall:.0f} s"
           + (f"; failed: {', '.join(result['errors'])}" if result["errors"] else "") + ")",
           file=sys.stderr)
     return result

@@ -230,7 +230,7 @@ def test_merge_replaces_the_rerun_parts_and_says_so():
     assert out["errors"] == {"art/usar": "boom"}  # the rerun part's old error is gone
     assert out["machine"]["date"] == "2026-12-21T10:00:00" and out["machine"]["cpu"] == "X"
     assert out["machine"]["note"] == (
-        "first run The ppo part is a rerun on the same machine, merged in: 2026-12-21T15:00:00 "
+        "first run. The ppo part is a rerun on the same machine, merged in: 2026-12-21T15:00:00 "
         "(load average 1.0 / 1.8 at its start / end); after the change.")
     # a rerun part that failed keeps the base's data and records its failure
     out = suite.merged(base, _suite_file({}, {"art/pacman": "new"}), "")
