@@ -376,6 +376,10 @@ def main(argv=None) -> dict:
         except (OSError, ValueError) as e:
             ap.error(f"--merge: {args.out} is not a suite file to merge into ({e}); "
                      "run the whole suite first, or leave out --merge")
+        if bool(base.get("quick")) != args.quick:
+            kind = "a --quick" if base.get("quick") else "a full"
+            ap.error(f"--merge: {args.out} is {kind} run; rerun its parts the same way "
+                     "(with or without --quick as it was)")
     t0 = time.perf_counter()
     result = Suite(args).run_all()
     result["wall_s"] = wall = time.perf_counter() - t0

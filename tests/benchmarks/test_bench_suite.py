@@ -255,6 +255,11 @@ def test_merge_refuses_before_running_anything(tmp_path, capsys):
     with pytest.raises(SystemExit):
         suite.main(["--merge", "--only", "ppo", "--out", str(tmp_path / "missing.json")])
     assert "run the whole suite first, or leave out --merge" in capsys.readouterr().err
+    full = tmp_path / "full.json"
+    full.write_text(json.dumps({**_suite_file({}, {}), "quick": False}))
+    with pytest.raises(SystemExit):
+        suite.main(["--merge", "--only", "ppo", "--quick", "--out", str(full)])
+    assert "is a full run; rerun its parts the same way" in capsys.readouterr().err
 
 
 @pytest.mark.timeout(120)
