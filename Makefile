@@ -35,7 +35,7 @@ lock: install
 
 # Benchmarks (need the `bench` extra: the CPU build of torch 2.13.0 for the PPO peer, Jumanji
 # for the Pacman peer): every benchmark side by side (benchmarks/suite.json), then the
-# generated section of benchmarks/RESULTS.md (about 20 min on the idle 2-core CPU machine).
+# generated section of benchmarks/RESULTS.md (20-40 min on the 2-core CPU machines so far).
 bench: install
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,bench]'
 	$(BIN)/python benchmarks/suite.py
