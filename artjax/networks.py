@@ -357,9 +357,9 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
                         and conv_algorithm(cfg, (h, w, kernel.shape[-2])) == "winograd")
                 h, w = h - 1, w - 1
                 if wino:
-                    m = winograd.tile_for((h + 1, w + 1, kernel.shape[-2]))
-                    blocks = -(-h // m) * -(-w // m)
-                    total += 2 * blocks * (m + 1) ** 2 * kernel.size // 4
+                    shape = (h + 1, w + 1, kernel.shape[-2])
+                    total += 2 * winograd.products(shape, winograd.tile_for(shape)) * (
+                        kernel.size // 4)
                 else:
                     total += 2 * h * w * kernel.size
                 if pooled:

@@ -112,11 +112,17 @@ def error_growth(m: int) -> float:
     return float(side**2)
 
 
+def products(shape: tuple[int, ...], m: int) -> int:
+    """The products per input/output channel pair F(m x m, 2 x 2) runs on an input shaped
+    (..., H, W, C): (m + 1)^2 per tile, padded tiles included (direct: 4 per output)."""
+    th, tw = _grid(shape[-3], shape[-2], m)
+    return th * tw * (m + 1) ** 2
+
+
 def tile_for(shape: tuple[int, ...]) -> int:
-    """The tile m (of `TILES`) with the fewest products for an input shaped (..., H, W, C):
-    (m + 1)^2 per tile, padded tiles included; ties go to the smaller m (less rounding)."""
-    h, w = shape[-3], shape[-2]
-    return min(TILES, key=lambda m: (np.prod(_grid(h, w, m)) * (m + 1) ** 2, m))
+    """The tile m (of `TILES`) with the fewest `products` for an input shaped (..., H, W,
+    C); ties go to the smaller m (less rounding)."""
+    return min(TILES, key=lambda m: (products(shape, m), m))
 
 
 def _grid(h: int, w: int, m: int) -> tuple[int, int]:

@@ -157,8 +157,10 @@ def _winograd_text(part: dict) -> str:
     F(6x6, 2x2) (session 17) carry no `winograd_tile` and ran F(3x3, 2x2)."""
     tiles = {r.get("winograd_tile", 3) for r in part.get("rows", [])
              if r.get("network") == "authors_cnn" and not r["impl"].startswith("torch")}
+    from artjax import winograd
+
     m = max(tiles) if tiles else 3
-    fewer = 36 * 4 / ((-(-6 // m)) ** 2 * (m + 1) ** 2)  # direct: 4 per output of 6 x 6
+    fewer = 36 * 4 / winograd.products((7, 7, 64), m)  # direct: 4 per output of 6 x 6
     return f"F({m}x{m}, 2x2), {fewer:.2f}x fewer multiply-adds"
 
 
