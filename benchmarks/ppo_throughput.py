@@ -231,7 +231,7 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
 PROTOCOL = "@lockstep "
 # The layout of each regime's JAX side in `--lockstep`, at issue 9's 5 seeds: its best
 # measured (RESULTS.md), for both the seeds over 5 host devices in one process. For the CNN
-# that is 1.14-1.26x faster than 3 + 2 seeds in two pinned processes (whose 2-seed core
+# that is 1.14-1.39x faster than 3 + 2 seeds in two pinned processes (whose 2-seed core
 # idles a third of each update; session 18); sessions 15-17 read the CNN at 2 seeds, 1 + 1.
 LOCKSTEP_LAYOUT = {"authors_cnn": ("devices", 5), "objects": ("devices", 5)}
 
