@@ -45,9 +45,10 @@ class NetworkConfig:
     `conv_algorithm`: how the 2x2 convolutions are computed, the same function either way
     up to float32 rounding: `im2col` (one matrix product of the four shifted views),
     `winograd` (F(m x m, 2 x 2) minimal filtering, `artjax.winograd`: F(6x6, 2x2) on the
-    authors' CNN's last layer, 2.94x fewer multiply-adds) or `auto`: Winograd where it
-    measured faster on the CPU (layers with at least 64 input channels tiled whole by
-    `winograd.tile_for`'s m of 3 or 6, e.g. the authors' CNN's last layer),
+    authors' CNN's last layer, 2.94x fewer multiply-adds, F(7x7, 2x2) on its second, 3.06x)
+    or `auto`: Winograd where it measured faster on the CPU (layers tiled whole by
+    `winograd.tile_for`'s m of 3 or 6 with at least 64 input channels, or of 7 with at
+    least 32: the authors' CNN's second and last layers, `networks.conv_algorithm`),
     im2col elsewhere. The authors' CNN's first layer (convolution, ReLU and pool in one,
     `Conv2x2ReLUPool`) always takes the im2col product.
     """

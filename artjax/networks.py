@@ -187,21 +187,26 @@ def pooled_layer(cfg: NetworkConfig, index: int) -> bool:
     return cfg.kind == "authors_cnn" and index == 0
 
 
-WINOGRAD_MIN_CHANNELS = 64  # measured faster than im2col from here (`conv_algorithm="auto"`)
+# per tile m, the input channels from which Winograd measured faster than im2col
+# (`conv_algorithm="auto"`): m = 3 and 6 at 64 (sessions 12 and 17), m = 7 at 32 (session
+# 19, the authors' 8x8x32 layer); m = 2, and m = 3 or 6 below 64 channels, never did
+WINOGRAD_MIN_CHANNELS = {3: 64, 6: 64, 7: 32}
 
 
 def conv_algorithm(cfg: NetworkConfig, in_shape: tuple[int, ...]) -> str:
     """The algorithm `cfg.conv_algorithm` gives a 2x2 convolution of an input shaped
     `in_shape` (..., H, W, C): `auto` picks Winograd only where it measured faster than
-    im2col on the CPU (RESULTS.md, sessions 12 and 17): at least 64 input channels and
-    whole output tiles of `winograd.tile_for`'s m, 3 or 6 (the authors' CNN's 7x7x64 ->
-    6x6x128 layer: one tile of m = 6); on its 8x8x32 and 17x17x3 layers it was on par or
-    slower, and m = 2 (1.78x fewer products) was never measured, so it is left to im2col."""
+    im2col on the CPU (RESULTS.md, sessions 12, 17 and 19): whole output tiles of
+    `winograd.tile_for`'s m and at least `WINOGRAD_MIN_CHANNELS[m]` input channels: the
+    authors' CNN's 7x7x64 -> 6x6x128 layer (one tile of m = 6) and 8x8x32 -> 7x7x64 layer
+    (one tile of m = 7). Its 17x17x3 layer stays im2col (3 channels: the transforms cost
+    more than the products), as do padded tiles (the 8x8x32 layer as m = 2 or 3 was on par
+    or slower) and m = 2 (never measured faster)."""
     if cfg.conv_algorithm != "auto":
         return cfg.conv_algorithm
-    wide = in_shape[-1] >= WINOGRAD_MIN_CHANNELS
-    tiled = winograd.tile_for(in_shape) != 2 and winograd.divides_output(in_shape)
-    return "winograd" if wide and tiled else "im2col"
+    m = winograd.tile_for(in_shape)
+    wide = in_shape[-1] >= WINOGRAD_MIN_CHANNELS.get(m, float("inf"))
+    return "winograd" if wide and winograd.divides_output(in_shape) else "im2col"
 
 
 class Tower(nn.Module):

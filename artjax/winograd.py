@@ -6,12 +6,13 @@ input/output channel pair instead of 4 m^2: the input tile and the kernel are ca
 into a transformed domain by fixed matrices of small rationals (`_BT`, `_G`), multiplied
 pointwise there (for many channels: one matrix product per transformed point over the
 channels), and carried back (`_AT`). For m = 3 that is 16 products for 9 outputs instead
-of 36, 2.25x fewer multiply-adds; for m = 6, 49 for 36 instead of 144, 2.94x fewer. The
-transforms are sums of scaled slices.
+of 36, 2.25x fewer multiply-adds; for m = 6, 49 for 36 instead of 144, 2.94x fewer; for
+m = 7, 64 for 49 instead of 196, 3.06x fewer. The matrices come from each tile's
+Toom-Cook points (`POINTS`, `toom_cook`); the transforms are sums of scaled slices.
 
 Why here: in the authors' 32-64-128 CNN the last convolution (7x7x64 -> 6x6x128) is
-about 70% of the network's arithmetic, and PPO's update runs it forward and backward
-128 times an update. The backward pass is written by hand (`jax.custom_vjp`) because
+about 70% of the network's arithmetic and the second (8x8x32 -> 7x7x64) most of the rest,
+and PPO's update runs them forward and backward 128 times an update. The backward pass is written by hand (`jax.custom_vjp`) because
 autodiff through the overlapping strided tiles produced scatter-like pads that ran
 several times slower than the forward pass: here the kernel's gradient is a product in
 the transformed domain (the saved input tiles against the output gradient carried in by
@@ -24,55 +25,70 @@ about 1e-6 for m = 2 and 3 (points 0, -1 and infinity; 0, +-1 and infinity: ever
 transform entry is 0, +-1 or +-1/2, exact in binary) and about 1e-5 for m = 6 (points 0,
 +-1, +-1/2, 2 and infinity: the input and output transforms are still exact dyadic
 rationals, AT's up to 32, and the kernel transform's entries such as 2/45 round once, on
-the kernel); `error_growth` is the bound's factor per tile (9, 9 and 215).
+the kernel) and m = 7 (-2 added: AT's entries up to 64); `error_growth` is the bound's
+factor per tile (9, 9, 215 and 391).
 `tile_for` picks the tile with the fewest products for a shape: m = 6 for the authors'
 7x7 input, one tile and 49 products per channel pair instead of four tiles of 16 (1.31x
-fewer), and no overlapping tiles to fold back in the backward pass. Whole PPO updates of
-the authors' CNN with m = 6 against m = 3 (session 17, one core each, side by side): 1.25x
-faster at 3 seeds vmapped, within 2% at one seed (benchmarks/RESULTS.md).
+fewer), and no overlapping tiles to fold back in the backward pass; m = 7 for their 8x8
+input, one tile of 64 instead of nine of 16. Whole PPO updates of the authors' CNN with
+m = 6 against m = 3 (session 17, one core each, side by side): 1.25x faster at 3 seeds
+vmapped, within 2% at one seed; the 8x8 layer by m = 7 instead of im2col (session 19):
+1.11x at 3 seeds, 1.01x at one (benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
 
+from fractions import Fraction
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-# y = AT @ ((G @ g) * (BT @ d)) computes y_i = d_i g_0 + d_{i+1} g_1, i < m, exactly.
-_MATRICES = {
-    2: (  # points 0, -1, infinity
-        np.array([[1, 1, 0], [0, -1, 1]], np.float64),
-        np.array([[1, 0], [-1, 1], [0, 1]], np.float64),
-        np.array([[1, 1, 0], [0, 1, 0], [0, 1, 1]], np.float64),
-    ),
-    3: (  # points 0, 1, -1, infinity
-        np.array([[1, 1, 1, 0], [0, 1, -1, 0], [0, 1, 1, 1]], np.float64),
-        np.array([[-1, 0], [0.5, 0.5], [0.5, -0.5], [0, 1]], np.float64),
-        np.array([[-1, 0, 1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, -1, 0, 1]], np.float64),
-    ),
-    # points 0, 1, -1, 1/2, -1/2, 2, infinity (Toom-Cook: AT's columns are the points'
-    # powers, G's rows the points' powers over prod_{q != p} (a_p - a_q), BT's rows the
-    # coefficients of prod_{q != p} (x - a_q); the identity is checked in the tests)
-    6: (
-        np.array([[1, 1, 1, 1, 1, 1, 0],
-                  [0, 1, -1, 1 / 2, -1 / 2, 2, 0],
-                  [0, 1, 1, 1 / 4, 1 / 4, 4, 0],
-                  [0, 1, -1, 1 / 8, -1 / 8, 8, 0],
-                  [0, 1, 1, 1 / 16, 1 / 16, 16, 0],
-                  [0, 1, -1, 1 / 32, -1 / 32, 32, 1]], np.float64),
-        np.array([[-2, 0], [-2 / 3, -2 / 3], [-2 / 9, 2 / 9], [16 / 9, 8 / 9],
-                  [16 / 15, -8 / 15], [2 / 45, 4 / 45], [0, 1]], np.float64),
-        np.array([[-1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1, 0],
-                  [0, 1 / 2, 1 / 4, -9 / 4, -1, 1, 0],
-                  [0, -1 / 2, 3 / 4, 7 / 4, -3, 1, 0],
-                  [0, 1, 3 / 2, -2, -3 / 2, 1, 0],
-                  [0, -1, 5 / 2, 0, -5 / 2, 1, 0],
-                  [0, 1 / 4, 0, -5 / 4, 0, 1, 0],
-                  [0, -1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1]], np.float64),
-    ),
+def toom_cook(points: tuple[Fraction, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F(m, 2)'s matrices (AT (m, n), G (n, 2), BT (n, n), n = m + 1) from its m finite
+    Toom-Cook points and infinity, such that y = AT @ ((G @ g) * (BT @ d)) computes
+    y_i = d_i g_0 + d_{i+1} g_1, i < m, exactly: AT's columns are the points' powers, G's
+    rows the kernel polynomial's value at each point over prod_{q != p} (a_p - a_q), BT's
+    rows the coefficients of prod_{q != p} (x - a_q); infinity's column, row and row pick
+    the leading coefficients. Computed in exact fractions and stored as float64 (every
+    entry is a dyadic or small rational; the tests check the identity)."""
+    m = len(points)
+    n = m + 1
+
+    def poly(roots):  # coefficients, lowest first, of prod (x - r)
+        out = [Fraction(1)]
+        for r in roots:  # times (x - r): c_k <- c_{k-1} - r c_k
+            out = [low - r * c for c, low in zip([*out, Fraction(0)], [Fraction(0), *out])]
+        return out
+
+    at = np.zeros((m, n))
+    g = np.zeros((n, 2))
+    bt = np.zeros((n, n))
+    for p, a in enumerate(points):
+        others = [b for q, b in enumerate(points) if q != p]
+        den = Fraction(1)
+        for b in others:
+            den *= a - b
+        at[:, p] = [float(a**i) for i in range(m)]
+        g[p] = [float(1 / den), float(a / den)]
+        bt[p, :m] = [float(c) for c in poly(others)]
+    at[m - 1, m] = 1.0
+    g[m] = [0.0, 1.0]
+    bt[m] = [float(c) for c in poly(points)]
+    return at, g, bt
+
+
+_HALF = Fraction(1, 2)
+# each tile's finite points (and infinity): 0 and +-1 first, then +-1/2 and +-2, which keep
+# every input and output transform entry a dyadic rational (exact in binary)
+POINTS = {
+    2: (Fraction(0), Fraction(-1)),
+    3: (Fraction(0), Fraction(1), Fraction(-1)),
+    6: (Fraction(0), Fraction(1), Fraction(-1), _HALF, -_HALF, Fraction(2)),
+    7: (Fraction(0), Fraction(1), Fraction(-1), _HALF, -_HALF, Fraction(2), Fraction(-2)),
 }
+_MATRICES = {m: toom_cook(points) for m, points in POINTS.items()}
 TILES = tuple(_MATRICES)
 
 
@@ -104,7 +120,8 @@ def error_growth(m: int) -> float:
     """How much F(m x m, 2 x 2) can grow float32 rounding against a direct convolution:
     the square (one factor per side) of max_i sum_p |AT[i, p]| (|G[p, 0]| + |G[p, 1]|)
     sum_j |BT[p, j]|, the largest magnitude an output's products and transforms are made
-    of per unit of the input's and kernel's magnitudes. 9 for m = 2 and 3, 215 for m = 6;
+    of per unit of the input's and kernel's magnitudes. 9 for m = 2 and 3, 215 for m = 6,
+    391 for m = 7;
     the tests bound the measured error by eps x this x the magnitudes' direct
     convolution (measured at most 0.28 of that, every tile)."""
     at, g, bt = _MATRICES[_tile(m, ())]

@@ -7,8 +7,15 @@ two sides of a round see one machine state, and a slow core cannot favour one si
 process compiles (its first update, not timed), then times `--updates` updates; a round's
 ratio is the before process's median over the after one's.
 
+With `--devices D` (D > 1) the seeds are split over D host devices in each process, as
+`artjax train --devices D` runs them, and a process needs the whole machine: the two
+sides then run one after the other in each round, free on every core, the order swapped
+every round (rounds a minute or two apart see nearly one machine state; more rounds
+for a noisy one).
+
     git worktree add /tmp/before HEAD~1
     python benchmarks/ab_update.py --before /tmp/before --after . --seeds 3 --rounds 4
+    python benchmarks/ab_update.py --before /tmp/before --after . --seeds 5 --devices 5
 """
 
 from __future__ import annotations
@@ -23,14 +30,29 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def one(checkout: str, network: str, seeds: int, updates: int) -> dict:
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+
+
+def one(checkout: str, network: str, seeds: int, updates: int, devices: int = 1) -> dict:
     """In this process: `checkout`'s own `ppo_throughput.one_jax` (its `artjax`), one
-    compiling update then `updates` timed ones."""
+    compiling update then `updates` timed ones, the seeds over `devices` host devices
+    (the process was started with that many: `side_env`)."""
     root = str(Path(checkout).resolve())
     sys.path[:0] = [root, os.path.join(root, "benchmarks")]
     import ppo_throughput as theirs
 
-    return {"checkout": root, **theirs.one_jax(network, seeds, updates)}
+    extra = {} if devices == 1 else {"devices": devices}
+    return {"checkout": root, **theirs.one_jax(network, seeds, updates, **extra)}
+
+
+def side_env(devices: int) -> dict | None:
+    """The environment of a side's process: XLA's host devices set before JAX starts
+    (None: the driver's own, for one device)."""
+    if devices == 1:
+        return None
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if not f.startswith(HOST_DEVICES_FLAG))
+    return {**os.environ, "XLA_FLAGS": f"{flags} {HOST_DEVICES_FLAG}={devices}".strip()}
 
 
 def summarize(rounds: list[dict]) -> dict:
@@ -38,7 +60,8 @@ def summarize(rounds: list[dict]) -> dict:
     per = []
     for r in rounds:
         b, a = statistics.median(r["before"]["update_s"]), statistics.median(r["after"]["update_s"])
-        per.append({"before_s": b, "after_s": a, "speedup": b / a, "cores": r["cores"]})
+        layout = {k: r[k] for k in ("cores", "order") if k in r}
+        per.append({"before_s": b, "after_s": a, "speedup": b / a, **layout})
     return {"rounds": per,
             "before_s": statistics.median(p["before_s"] for p in per),
             "after_s": statistics.median(p["after_s"] for p in per),
@@ -51,14 +74,20 @@ def main(argv=None) -> None:
     ap.add_argument("--after", help="checkout of the code after it (required)")
     ap.add_argument("--network", default="authors_cnn", choices=("authors_cnn", "objects"))
     ap.add_argument("--seeds", type=int, default=1, help="seeds vmapped in each process")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="host devices the seeds are split over (> 1: the sides run in "
+                         "turn on every core instead of side by side on a core each)")
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--updates", type=int, default=3, help="timed updates per process")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
-        print(json.dumps(one(args.one, args.network, args.seeds, args.updates)))
+        print(json.dumps(one(args.one, args.network, args.seeds, args.updates,
+                             args.devices)))
         return
+    if args.devices < 1 or args.seeds < 1:
+        ap.error(f"--seeds {args.seeds} --devices {args.devices}: both must be at least 1")
     # the driver's helper from this checkout; imported here, not in the `--one` processes,
     # whose `ppo_throughput` (and `artjax`) must be their own checkout's
     sys.path.insert(0, str(ROOT))
@@ -73,25 +102,38 @@ def main(argv=None) -> None:
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) < 2:
         raise SystemExit("ab_update needs 2 cores: one per side")
+    in_turn = args.devices > 1
+
+    def start(side: str, core: int | None):
+        cmd = [sys.executable, __file__, "--one", getattr(args, side), "--network",
+               args.network, "--seeds", str(args.seeds), "--updates", str(args.updates),
+               "--devices", str(args.devices)]
+        return pinned_popen(cmd, core, env=side_env(args.devices))
+
+    def result(r: int, side: str, proc) -> dict:
+        text, _ = proc.communicate()
+        if proc.returncode:
+            raise SystemExit(f"round {r + 1}: the {side} process exited {proc.returncode}")
+        return json.loads(text.strip().splitlines()[-1])
+
     rounds = []
     for r in range(args.rounds):
         pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
-        procs = {}
-        for side, core in zip(("before", "after"), pair, strict=True):
-            cmd = [sys.executable, __file__, "--one", getattr(args, side), "--network",
-                   args.network, "--seeds", str(args.seeds), "--updates", str(args.updates)]
-            procs[side] = pinned_popen(cmd, core)
-        out = {}
-        for side, proc in procs.items():
-            text, _ = proc.communicate()
-            if proc.returncode:
-                raise SystemExit(f"round {r + 1}: the {side} process exited {proc.returncode}")
-            out[side] = json.loads(text.strip().splitlines()[-1])
-        rounds.append({**out, "cores": {"before": pair[0], "after": pair[1]}})
+        if in_turn:  # one process at a time, every core; the first side alternates
+            order = ("before", "after") if r % 2 == 0 else ("after", "before")
+            out = {side: result(r, side, start(side, None)) for side in order}
+            rounds.append({**out, "order": list(order)})
+        else:
+            procs = {side: start(side, core)
+                     for side, core in zip(("before", "after"), pair, strict=True)}
+            out = {side: result(r, side, proc) for side, proc in procs.items()}
+            rounds.append({**out, "cores": {"before": pair[0], "after": pair[1]}})
         s = summarize(rounds[-1:])
         print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
               f"update, {s['speedup']:.3f}x", flush=True)
-    res = {"network": args.network, "seeds": args.seeds, **summarize(rounds),
+    res = {"network": args.network, "seeds": args.seeds, "devices": args.devices,
+           "layout": "in turn, every core" if in_turn else "side by side, a core each",
+           **summarize(rounds),
            "raw": rounds}
     print(f"median over {args.rounds} rounds: before {res['before_s']:.2f} s, after "
           f"{res['after_s']:.2f} s, {res['speedup']:.3f}x "

@@ -102,6 +102,25 @@ def network_config(network: str):
     return C.NetworkConfig(kind=network, hidden=())
 
 
+def winograd_layers(net, obs_shape: tuple[int, ...]) -> list[dict]:
+    """The convolutions a network runs by Winograd: each one's input (H, W, C), output
+    channels and tile m (`networks.conv_algorithm`'s choice; the authors' CNN's layers)."""
+    from artjax import winograd
+    from artjax.networks import conv_algorithm, pooled_layer
+
+    if net.kind != "authors_cnn":
+        return []
+    layers, (h, w, c) = [], obs_shape
+    for i, out in enumerate((32, 64, 128)):
+        if pooled_layer(net, i):
+            h, w, c = (h - 1) // 2, (w - 1) // 2, out
+            continue
+        if conv_algorithm(net, (h, w, c)) == "winograd":
+            layers.append({"input": [h, w, c], "out": out, "m": winograd.tile_for((h, w, c))})
+        h, w, c = h - 1, w - 1, out
+    return layers
+
+
 def jax_updater(network: str, seeds: int, devices: int = 1):
     """`(row, update)`: the run's description and a function that runs one PPO update of
     `seeds` seeds vmapped (split over `devices` host devices, padded to a multiple of them)
@@ -138,8 +157,10 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
            "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
                                                  executed=True),
            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
-           # the tile of the authors' CNN's 7x7x64 layer (results_section reads it)
+           # the tile of the authors' CNN's 7x7x64 layer, and of every layer run by
+           # Winograd (results_section reads them)
            "winograd_tile": winograd.tile_for((7, 7, 64)) if network == "authors_cnn" else None,
+           "winograd_layers": winograd_layers(net, env.observation_shape),
            # 1 forward of both towers a rollout step (the actor while acting, the critic
            # after the loop), 3 x epochs for the update's forward and backward; the critic
            # on `final_obs` runs on the truncated entries only (USAR truncates at 500

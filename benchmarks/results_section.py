@@ -153,15 +153,24 @@ def _readings(part: dict) -> str:
 
 
 def _winograd_text(part: dict) -> str:
-    """The Winograd tile the run's CNN rows used for the 7x7x64 layer: rows from before
-    F(6x6, 2x2) (session 17) carry no `winograd_tile` and ran F(3x3, 2x2)."""
-    tiles = {r.get("winograd_tile", 3) for r in part.get("rows", [])
-             if r.get("network") == "authors_cnn" and not r["impl"].startswith("torch")}
+    """The convolutions the run's JAX CNN rows ran by Winograd and their tiles: rows from
+    before session 19 carry no `winograd_layers` and ran only the 7x7x64 layer so, by
+    their `winograd_tile` (rows from before F(6x6, 2x2), session 17, carry none: F(3x3))."""
     from artjax import winograd
 
-    m = max(tiles) if tiles else 3
-    fewer = 36 * 4 / winograd.products((7, 7, 64), m)  # direct: 4 per output of 6 x 6
-    return f"F({m}x{m}, 2x2), {fewer:.2f}x fewer multiply-adds"
+    jax_rows = [r for r in part.get("rows", [])
+                if r.get("network") == "authors_cnn" and not r["impl"].startswith("torch")]
+    layers = next((r["winograd_layers"] for r in jax_rows if "winograd_layers" in r), None)
+    if layers is None:
+        m = max((r.get("winograd_tile", 3) for r in jax_rows), default=3)
+        layers = [{"input": [7, 7, 64], "out": 128, "m": m}]
+    parts = []
+    for layer in layers:
+        (h, w, c), m = layer["input"], layer["m"]
+        fewer = 4 * (h - 1) * (w - 1) / winograd.products((h, w, c), m)  # direct: 4 an output
+        parts.append(f"{h}x{w}x{c} -> {h - 1}x{w - 1}x{layer['out']} layer by "
+                     f"F({m}x{m}, 2x2), {fewer:.2f}x fewer multiply-adds there")
+    return "; ".join(parts) if parts else "no layer"
 
 
 def network_label(row: dict) -> str:
@@ -201,8 +210,8 @@ def ppo_rows(part: dict) -> tuple[list[str], dict]:
              f"{_readings(part)}. "
              "`of matmul peak`: the network's nominal FLOPs (convolutions counted as direct "
              "ones, the same for both sides) per second over that peak; `executed`: the "
-             "products each side actually runs (the JAX side runs the CNN's 7x7x64 -> "
-             f"6x6x128 layer by Winograd's {_winograd_text(part)} there).",
+             "products each side actually runs (the JAX side runs, by Winograd's "
+             f"minimal filtering, the CNN's {_winograd_text(part)}).",
              ""]
     lines += _table(["network", "side", "seeds", "devices", "steps/s (all seeds)", "vs torch",
                      "of matmul peak", "executed", "first update", "peak RSS"], rows)

@@ -66,8 +66,9 @@ def test_flop_counts():
     authors = count_flops(authors_cfg, (17, 17, 3), 7)
     assert 5e6 < authors < 2e7
     # the auto algorithm runs the 7x7x64 -> 6x6x128 layer as one F(6x6, 2x2) tile of 49
-    # products instead of 36 x 4 per channel pair, in both towers
-    saved = 2 * 2 * (36 * 4 - 49) * 64 * 128
+    # products instead of 36 x 4 per channel pair and the 8x8x32 -> 7x7x64 one as one
+    # F(7x7, 2x2) tile of 64 instead of 49 x 4, in both towers
+    saved = 2 * 2 * ((36 * 4 - 49) * 64 * 128 + (49 * 4 - 64) * 32 * 64)
     assert count_flops(authors_cfg, (17, 17, 3), 7, executed=True) == authors - saved
     im2col = C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm="im2col")
     assert count_flops(im2col, (17, 17, 3), 7, executed=True) == authors
@@ -184,7 +185,8 @@ def test_pooled_product_gives_the_gradient_to_the_first_maximum():
 def test_conv_algorithms_give_the_same_network():
     """`conv_algorithm` changes how the authors' CNN is computed, not what: im2col,
     Winograd and auto agree (float32 rounding) on the values and gradients of both towers
-    with the same parameters; auto uses Winograd only on the 7x7x64 layer."""
+    with the same parameters; auto uses Winograd on the 8x8x32 and 7x7x64 layers (one
+    F(7x7) and one F(6x6) tile), not on the first (3 channels, pooled)."""
     from artjax.networks import ActorCritic, conv_algorithm
 
     obs = jax.random.randint(jax.random.PRNGKey(1), (4, 17, 17, 3), 0, 11).astype(jnp.uint8)
@@ -211,8 +213,12 @@ def test_conv_algorithms_give_the_same_network():
                 assert float(jnp.abs(x - y).max()) <= 1e-5 * float(jnp.abs(y).max()), a
     auto = C.NetworkConfig(kind="authors_cnn", conv_algorithm="auto")
     assert conv_algorithm(auto, (256, 7, 7, 64)) == "winograd"
-    assert conv_algorithm(auto, (256, 8, 8, 32)) == "im2col"
-    assert conv_algorithm(auto, (256, 8, 8, 64)) == "im2col"  # 7x7 output: padded tiles
+    assert conv_algorithm(auto, (256, 8, 8, 32)) == "winograd"  # one F(7x7) tile
+    assert conv_algorithm(auto, (256, 8, 8, 16)) == "im2col"  # too few channels
+    assert conv_algorithm(auto, (256, 16, 16, 32)) == "im2col"  # m = 3 needs 64 channels
+    assert conv_algorithm(auto, (256, 16, 16, 64)) == "winograd"  # 5 x 5 tiles of m = 3
+    assert conv_algorithm(auto, (256, 12, 12, 64)) == "im2col"  # 11x11: padded m = 6 tiles
+    assert conv_algorithm(auto, (256, 5, 5, 64)) == "im2col"  # m = 2: never measured faster
 
 
 def test_block_dense_is_dense_on_the_flattened_blocks():

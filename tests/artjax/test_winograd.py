@@ -30,9 +30,39 @@ def test_transforms_are_an_exact_minimal_filtering(m):
     np.testing.assert_allclose(identity, want, atol=1e-12)
 
 
+def test_toom_cook_gives_the_tables_the_layers_were_checked_with():
+    """`toom_cook` from the points gives, entry for entry, the matrices written out by
+    hand before it (F(2x2), F(3x3) and F(6x6) as used since sessions 12 and 17), and
+    F(7x7)'s with the points +-2 added: every input and output transform entry dyadic."""
+    tables = {
+        2: ([[1, 1, 0], [0, -1, 1]], [[1, 0], [-1, 1], [0, 1]],
+            [[1, 1, 0], [0, 1, 0], [0, 1, 1]]),
+        3: ([[1, 1, 1, 0], [0, 1, -1, 0], [0, 1, 1, 1]],
+            [[-1, 0], [0.5, 0.5], [0.5, -0.5], [0, 1]],
+            [[-1, 0, 1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, -1, 0, 1]]),
+        6: ([[1, 1, 1, 1, 1, 1, 0], [0, 1, -1, 1 / 2, -1 / 2, 2, 0],
+             [0, 1, 1, 1 / 4, 1 / 4, 4, 0], [0, 1, -1, 1 / 8, -1 / 8, 8, 0],
+             [0, 1, 1, 1 / 16, 1 / 16, 16, 0], [0, 1, -1, 1 / 32, -1 / 32, 32, 1]],
+            [[-2, 0], [-2 / 3, -2 / 3], [-2 / 9, 2 / 9], [16 / 9, 8 / 9],
+             [16 / 15, -8 / 15], [2 / 45, 4 / 45], [0, 1]],
+            [[-1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1, 0], [0, 1 / 2, 1 / 4, -9 / 4, -1, 1, 0],
+             [0, -1 / 2, 3 / 4, 7 / 4, -3, 1, 0], [0, 1, 3 / 2, -2, -3 / 2, 1, 0],
+             [0, -1, 5 / 2, 0, -5 / 2, 1, 0], [0, 1 / 4, 0, -5 / 4, 0, 1, 0],
+             [0, -1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1]]),
+    }
+    for m, table in tables.items():
+        for ours, theirs in zip(winograd._MATRICES[m], table, strict=True):
+            np.testing.assert_array_equal(ours, np.array(theirs, np.float64))
+    at, _, bt = winograd._MATRICES[7]
+    for entries in (at, bt):  # dyadic: exact after scaling by a power of two
+        np.testing.assert_array_equal(entries * 64, np.round(entries * 64))
+    assert winograd.error_growth(7) == pytest.approx(391.16, abs=0.01)
+
+
 def rounding_bound(m, scale):
     """A first-order bound on the float32 rounding of F(m x m, 2 x 2): eps x the
-    transforms' growth (`winograd.error_growth`, 9 for m = 2 and 3, 215 for m = 6) x the
+    transforms' growth (`winograd.error_growth`, 9 for m = 2 and 3, 215 for m = 6,
+    391 for m = 7) x the
     largest |x| * |k| sum a result is made of (the direct convolution of the magnitudes).
     Measured over 60 random cases per tile (session 17): at most 0.28 of it, every tile,
     values and both gradients."""
@@ -64,13 +94,17 @@ def test_values_and_gradients_equal_the_direct_convolution(m, shape):
 
 def test_tile_for_picks_the_fewest_products():
     """(m + 1)^2 products per tile, padded tiles counted, ties to the smaller m: the
-    authors' 7x7 input is one F(6x6) tile (49, not 4 x 16 = 64 for m = 3 or 9 x 9 = 81 for
-    m = 2); 5x5 is 4 tiles of m = 2 (36; m = 3 needs 4 x 16 = 64, m = 6 one padded 49);
-    10x10 is 9 tiles of m = 3 (144; m = 6: 4 x 49 = 196)."""
+    authors' 7x7 input is one F(6x6) tile (49, not 4 x 16 = 64 for m = 3, 9 x 9 = 81 for
+    m = 2 or one padded F(7x7) tile of 64); their 8x8 input one F(7x7) tile (64, not 144
+    for m = 2 or 3 or 4 x 49 = 196 for m = 6); 5x5 is 4 tiles of m = 2 (36; m = 3 needs
+    4 x 16 = 64, m = 6 one padded 49); 10x10 is 9 tiles of m = 3 (144; m = 6 and 7: 4 x 49
+    = 196 and 4 x 64 = 256); 13x13 is 4 tiles of m = 6 (196) against 4 of m = 7 (256)."""
     assert winograd.tile_for((256, 7, 7, 64)) == 6
+    assert winograd.tile_for((256, 8, 8, 32)) == 7
     assert winograd.tile_for((5, 5, 3)) == 2
     assert winograd.tile_for((2, 10, 10, 3)) == 3
-    assert winograd.tile_for((8, 8, 3)) == 2  # 16 x 9 = 9 x 16 = 144: the tie to m = 2
+    assert winograd.tile_for((13, 13, 3)) == 6
+    assert winograd.tile_for((4, 4, 3)) == 3  # one tile of 16 (m = 2: 4 x 9 = 36)
 
 
 def test_under_vmap_each_member_is_as_alone():
@@ -164,6 +198,8 @@ def test_unknown_tile_is_refused():
 def test_divides_output():
     assert winograd.divides_output((9, 7, 7, 64))  # m = 6 by default
     assert winograd.divides_output((9, 7, 7, 64), m=3)
-    assert not winograd.divides_output((9, 8, 8, 64))
+    assert winograd.divides_output((9, 8, 8, 64))  # m = 7 by default
+    assert not winograd.divides_output((9, 8, 8, 64), m=6)
+    assert not winograd.divides_output((9, 12, 12, 64))  # m = 6: 11 = 6 + 5
     assert winograd.divides_output((5, 5, 64), m=2)
     assert not winograd.divides_output((9, 9, 9, 64), m=6)

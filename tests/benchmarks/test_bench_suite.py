@@ -342,9 +342,23 @@ def test_quick_suite_writes_json_and_a_well_formed_section(tmp_path):
 
 
 def test_the_winograd_text_follows_the_rows_tile():
-    """Rows from before F(6x6, 2x2) carry no tile and ran F(3x3, 2x2)."""
+    """Rows from before F(6x6, 2x2) carry no tile and ran F(3x3, 2x2) on the 7x7x64 layer;
+    rows from before session 19 name only that layer's tile; newer rows list their
+    Winograd layers, as the benchmark records them for the current network."""
     old = {"rows": [{"impl": "jax", "network": "authors_cnn"}]}
-    new = {"rows": [{"impl": "torch", "network": "authors_cnn"},
+    mid = {"rows": [{"impl": "torch", "network": "authors_cnn"},
                     {"impl": "jax", "network": "authors_cnn", "winograd_tile": 6}]}
-    assert rs._winograd_text(old) == "F(3x3, 2x2), 2.25x fewer multiply-adds"
-    assert rs._winograd_text(new) == "F(6x6, 2x2), 2.94x fewer multiply-adds"
+    assert rs._winograd_text(old) == ("7x7x64 -> 6x6x128 layer by F(3x3, 2x2), 2.25x fewer "
+                                      "multiply-adds there")
+    assert rs._winograd_text(mid) == ("7x7x64 -> 6x6x128 layer by F(6x6, 2x2), 2.94x fewer "
+                                      "multiply-adds there")
+    from benchmarks.ppo_throughput import network_config, winograd_layers
+
+    layers = winograd_layers(network_config("authors_cnn"), (17, 17, 3))
+    assert layers == [{"input": [8, 8, 32], "out": 64, "m": 7},
+                      {"input": [7, 7, 64], "out": 128, "m": 6}]
+    new = {"rows": [{"impl": "jax", "network": "authors_cnn", "winograd_tile": 6,
+                     "winograd_layers": layers}]}
+    assert rs._winograd_text(new) == (
+        "8x8x32 -> 7x7x64 layer by F(7x7, 2x2), 3.06x fewer multiply-adds there; "
+        "7x7x64 -> 6x6x128 layer by F(6x6, 2x2), 2.94x fewer multiply-adds there")
