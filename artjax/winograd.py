@@ -12,13 +12,13 @@ Toom-Cook points (`POINTS`, `toom_cook`); the transforms are sums of scaled slic
 
 Why here: in the authors' 32-64-128 CNN the last convolution (7x7x64 -> 6x6x128) is
 about 70% of the network's arithmetic and the second (8x8x32 -> 7x7x64) most of the rest,
-and PPO's update runs them forward and backward 128 times an update. The backward pass is written by hand (`jax.custom_vjp`) because
-autodiff through the overlapping strided tiles produced scatter-like pads that ran
-several times slower than the forward pass: here the kernel's gradient is a product in
-the transformed domain (the saved input tiles against the output gradient carried in by
-the output transform's adjoint) and the input's gradient is the input transform's
-adjoint applied to the products' other gradient, the tiles' overlap folded back by
-shifted pads.
+and PPO's update runs them forward and backward 128 times an update. The backward pass
+is written by hand (`jax.custom_vjp`) because autodiff through the overlapping strided
+tiles produced scatter-like pads that ran several times slower than the forward pass:
+here the kernel's gradient is a product in the transformed domain (the saved input tiles
+against the output gradient carried in by the output transform's adjoint) and the
+input's gradient is the input transform's adjoint applied to the products' other
+gradient, the tiles' overlap folded back by shifted pads.
 
 The result equals the direct convolution up to float32 rounding: relative differences of
 about 1e-6 for m = 2 and 3 (points 0, -1 and infinity; 0, +-1 and infinity: every
@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
 def toom_cook(points: tuple[Fraction, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """F(m, 2)'s matrices (AT (m, n), G (n, 2), BT (n, n), n = m + 1) from its m finite
     Toom-Cook points and infinity, such that y = AT @ ((G @ g) * (BT @ d)) computes
@@ -59,7 +60,8 @@ def toom_cook(points: tuple[Fraction, ...]) -> tuple[np.ndarray, np.ndarray, np.
     def poly(roots):  # coefficients, lowest first, of prod (x - r)
         out = [Fraction(1)]
         for r in roots:  # times (x - r): c_k <- c_{k-1} - r c_k
-            out = [low - r * c for c, low in zip([*out, Fraction(0)], [Fraction(0), *out])]
+            out = [low - r * c
+                   for c, low in zip([*out, Fraction(0)], [Fraction(0), *out], strict=True)]
         return out
 
     at = np.zeros((m, n))
