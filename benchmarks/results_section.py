@@ -170,7 +170,7 @@ def _winograd_text(part: dict) -> str:
         fewer = 4 * (h - 1) * (w - 1) / winograd.products((h, w, c), m)  # direct: 4 an output
         parts.append(f"{h}x{w}x{c} -> {h - 1}x{w - 1}x{layer['out']} layer by "
                      f"F({m}x{m}, 2x2), {fewer:.2f}x fewer multiply-adds there")
-    return "; ".join(parts) if parts else "no layer"
+    return " and the ".join(parts) if parts else "no layer"
 
 
 def network_label(row: dict) -> str:

@@ -360,5 +360,5 @@ def test_the_winograd_text_follows_the_rows_tile():
     new = {"rows": [{"impl": "jax", "network": "authors_cnn", "winograd_tile": 6,
                      "winograd_layers": layers}]}
     assert rs._winograd_text(new) == (
-        "8x8x32 -> 7x7x64 layer by F(7x7, 2x2), 3.06x fewer multiply-adds there; "
+        "8x8x32 -> 7x7x64 layer by F(7x7, 2x2), 3.06x fewer multiply-adds there and the "
         "7x7x64 -> 6x6x128 layer by F(6x6, 2x2), 2.94x fewer multiply-adds there")
