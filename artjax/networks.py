@@ -209,6 +209,35 @@ def conv_algorithm(cfg: NetworkConfig, in_shape: tuple[int, ...]) -> str:
     return "winograd" if wide and winograd.divides_output(in_shape) else "im2col"
 
 
+AUTHORS_CHANNELS = (32, 64, 128)  # the authors' CNN's convolutions
+
+
+def conv_channels(cfg: NetworkConfig) -> tuple[int, ...]:
+    """The output channels of a tower's 2x2 convolutions (none for the dense kinds)."""
+    if cfg.kind not in CONV_KINDS:
+        return ()
+    return AUTHORS_CHANNELS if cfg.kind == "authors_cnn" else cfg.conv_channels
+
+
+def conv_layers(cfg: NetworkConfig, obs_shape: tuple[int, ...]) -> list[dict]:
+    """A tower's convolutions on observations shaped `obs_shape` (H, W, C), in order: each
+    one's `input` (H, W, C), `out` channels, whether it is the `pooled` first layer and
+    the `algorithm` it runs (`conv_algorithm`; the pooled layer always im2col)."""
+    channels = conv_channels(cfg)
+    if not channels:  # the dense kinds, on observations of any rank
+        return []
+    layers, (h, w, c) = [], obs_shape
+    for i, out in enumerate(channels):
+        pooled = pooled_layer(cfg, i)
+        algorithm = "im2col" if pooled else conv_algorithm(cfg, (h, w, c))
+        layers.append({"input": (h, w, c), "out": out, "pooled": pooled,
+                       "algorithm": algorithm})
+        h, w, c = h - 1, w - 1, out
+        if pooled:
+            h, w = h // 2, w // 2
+    return layers
+
+
 class Tower(nn.Module):
     """Dense layers (after convolutions for the CNN kinds) on encoded observations
     (`encode_observation`), ending in `out` linear units."""
@@ -225,7 +254,7 @@ class Tower(nn.Module):
         x = x.astype(jnp.float32)  # the `objects` features come stored as uint8
         in_blocks = False
         if cfg.kind in CONV_KINDS:
-            channels = (32, 64, 128) if cfg.kind == "authors_cnn" else cfg.conv_channels
+            channels = conv_channels(cfg)
             for i, c in enumerate(channels):
                 if pooled_layer(cfg, i):
                     x = Conv2x2ReLUPool(c, name=f"Conv_{i}")(x)
@@ -349,26 +378,16 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
     params = ActorCritic(cfg, num_actions, len(obs_shape)).init(
         jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape), jnp.uint8)
     )
+    convs = 0  # one tower's
+    for layer in conv_layers(cfg, obs_shape):
+        (h, w, c), pairs = layer["input"], layer["input"][-1] * layer["out"]
+        if executed and layer["algorithm"] == "winograd":
+            convs += 2 * winograd.products((h, w, c), winograd.tile_for((h, w, c))) * pairs
+        else:
+            convs += 2 * (h - 1) * (w - 1) * 4 * pairs
     total = 0
-    spatial = obs_shape[:-1]
     for tower in ("actor", "critic"):
         layers = params["params"][tower]
-        h, w = spatial if len(spatial) == 2 else (1, 1)
-        for name in sorted(layers, key=lambda n: (not n.startswith("Conv"), int(n.split("_")[1]))):
-            kernel = layers[name]["kernel"]
-            if name.startswith("Conv"):
-                pooled = pooled_layer(cfg, int(name.split("_")[1]))
-                wino = (executed and not pooled
-                        and conv_algorithm(cfg, (h, w, kernel.shape[-2])) == "winograd")
-                h, w = h - 1, w - 1
-                if wino:
-                    shape = (h + 1, w + 1, kernel.shape[-2])
-                    total += 2 * winograd.products(shape, winograd.tile_for(shape)) * (
-                        kernel.size // 4)
-                else:
-                    total += 2 * h * w * kernel.size
-                if pooled:
-                    h, w = h // 2, w // 2
-            else:
-                total += 2 * kernel.size
+        total += convs + sum(2 * layers[name]["kernel"].size for name in layers
+                             if not name.startswith("Conv"))
     return int(total)

@@ -123,9 +123,8 @@ def error_growth(m: int) -> float:
     the square (one factor per side) of max_i sum_p |AT[i, p]| (|G[p, 0]| + |G[p, 1]|)
     sum_j |BT[p, j]|, the largest magnitude an output's products and transforms are made
     of per unit of the input's and kernel's magnitudes. 9 for m = 2 and 3, 215 for m = 6,
-    391 for m = 7;
-    the tests bound the measured error by eps x this x the magnitudes' direct
-    convolution (measured at most 0.28 of that, every tile)."""
+    391 for m = 7; the tests bound the measured error by eps x this x the magnitudes'
+    direct convolution (measured at most 0.28 of that, every tile)."""
     at, g, bt = _MATRICES[_tile(m, ())]
     side = (np.abs(at) @ (np.abs(g).sum(1)[:, None] * np.abs(bt))).max()
     return float(side**2)

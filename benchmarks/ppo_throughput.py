@@ -8,7 +8,8 @@ apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout
 + 3 x epochs for the update's forward and backward), set
 against this machine's float32 matmul peak measured in the same run: the nominal FLOPs
 (convolutions counted as direct ones) and, for the JAX side, the products it executes
-(fewer: the authors' CNN's last layer runs by Winograd's F(6x6, 2x2), `artjax.winograd`).
+(fewer: the authors' CNN's second and last layers run by Winograd's F(7x7, 2x2) and
+F(6x6, 2x2), `artjax.winograd`).
 
     python benchmarks/ppo_throughput.py                  # both regimes
     python benchmarks/ppo_throughput.py --regimes objects --updates 4
@@ -103,22 +104,14 @@ def network_config(network: str):
 
 
 def winograd_layers(net, obs_shape: tuple[int, ...]) -> list[dict]:
-    """The convolutions a network runs by Winograd: each one's input (H, W, C), output
-    channels and tile m (`networks.conv_algorithm`'s choice; the authors' CNN's layers)."""
+    """The convolutions a network runs by Winograd (`networks.conv_layers`): each one's
+    input (H, W, C), output channels and tile m."""
     from artjax import winograd
-    from artjax.networks import conv_algorithm, pooled_layer
+    from artjax.networks import conv_layers
 
-    if net.kind != "authors_cnn":
-        return []
-    layers, (h, w, c) = [], obs_shape
-    for i, out in enumerate((32, 64, 128)):
-        if pooled_layer(net, i):
-            h, w, c = (h - 1) // 2, (w - 1) // 2, out
-            continue
-        if conv_algorithm(net, (h, w, c)) == "winograd":
-            layers.append({"input": [h, w, c], "out": out, "m": winograd.tile_for((h, w, c))})
-        h, w, c = h - 1, w - 1, out
-    return layers
+    return [{"input": list(layer["input"]), "out": layer["out"],
+             "m": winograd.tile_for(layer["input"])}
+            for layer in conv_layers(net, obs_shape) if layer["algorithm"] == "winograd"]
 
 
 def jax_updater(network: str, seeds: int, devices: int = 1):
@@ -130,7 +123,7 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
 
     import envs
     from artjax import config as C
-    from artjax import parallel, winograd
+    from artjax import parallel
     from artjax.networks import count_flops
     from artjax.train import make_train
 
@@ -157,9 +150,8 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
            "flops_forward_executed": count_flops(net, env.observation_shape, env.num_actions,
                                                  executed=True),
            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
-           # the tile of the authors' CNN's 7x7x64 layer, and of every layer run by
-           # Winograd (results_section reads them)
-           "winograd_tile": winograd.tile_for((7, 7, 64)) if network == "authors_cnn" else None,
+           # every layer run by Winograd and its tile (results_section reads them; rows
+           # from before session 19 carry the 7x7x64 layer's `winograd_tile` instead)
            "winograd_layers": winograd_layers(net, env.observation_shape),
            # 1 forward of both towers a rollout step (the actor while acting, the critic
            # after the loop), 3 x epochs for the update's forward and backward; the critic
