@@ -41,8 +41,7 @@ def one(checkout: str, network: str, seeds: int, updates: int, devices: int = 1)
     sys.path[:0] = [root, os.path.join(root, "benchmarks")]
     import ppo_throughput as theirs
 
-    extra = {} if devices == 1 else {"devices": devices}
-    return {"checkout": root, **theirs.one_jax(network, seeds, updates, **extra)}
+    return {"checkout": root, **theirs.one_jax(network, seeds, updates, devices)}
 
 
 def side_env(devices: int) -> dict | None:
