@@ -178,13 +178,13 @@ def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
 
 
 def _kernel_points_adjoint(du: jax.Array, m: int) -> jax.Array:
-    """(n, n, C, O) -> (2, 2, C, O): G^T du G, the adjoint of `_kernel_points`."""
+    """(n, n, C, O) -> (2, 2, C, O): G^T du G, the adjoint of `_kernel_points`, as two
+    `_pass`es. Written as nested `_lincomb`s (each of the four outputs a sum over the n x n
+    points), XLA:CPU fused the whole chain into one loop that ran at 1.2 ms a minibatch part
+    for the 7x7x64 -> 6x6x128 layer, about 7% of a PPO update; two passes take a fifth of
+    that in isolation."""
     _, g, _ = _MATRICES[m]
-    n = m + 1
-    rows = [[_lincomb(g[:, k], [du[a, b] for a in range(n)]) for b in range(n)]
-            for k in range(2)]
-    return jnp.stack([jnp.stack([_lincomb(g[:, ll], rows[k]) for ll in range(2)])
-                      for k in range(2)])
+    return _pass(g.T, _pass(g.T, du, 0), 1)
 
 
 def _untile(y: jax.Array, lead: list[int], th: int, tw: int, h: int, w: int) -> jax.Array:
