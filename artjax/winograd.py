@@ -249,7 +249,8 @@ def _forward_blocks(x, kernel, m):
     u = _kernel_points(kernel, m)
     prod = jnp.einsum("pbc,pco->pbo", v, u).reshape(n, n, *lead, th, tw, kernel.shape[-1])
     y = _pass(at, _pass(at, prod, 0), 1)
-    return y, (v, u, x.shape)
+    # the kernel, not u, for the backward pass: it takes u with its channel axes swapped
+    return y, (v, kernel, x.shape)
 
 
 def _backward(m, residuals, dy):
@@ -267,7 +268,7 @@ def _backward(m, residuals, dy):
 
 
 def _backward_blocks(m, residuals, blocks):
-    v, u, x_shape = residuals
+    v, kernel, x_shape = residuals
     m = _tile(m, x_shape)
     at, _, bt = _MATRICES[m]
     n = m + 1
@@ -279,7 +280,11 @@ def _backward_blocks(m, residuals, blocks):
     dprod = _pass(at.T, _pass(at.T, blocks, 0), 1).reshape(n * n, -1, o)
     du = jnp.einsum("pbc,pbo->pco", v, dprod).reshape(n, n, c, o)
     dkernel = _kernel_points_adjoint(du, m)
-    dv = jnp.einsum("pbo,pco->pbc", dprod, u).reshape(n, n, *lead, th, tw, c)
+    # u's channel axes swapped, built from the kernel's four taps swapped (C x O each)
+    # rather than a transpose of u's n*n points: contracting u's minor axis, XLA:CPU
+    # copied u into that layout first, 0.35 ms a minibatch part for the 6x6x128 layer
+    u_t = _kernel_points(jnp.swapaxes(kernel, -1, -2), m)
+    dv = jnp.einsum("pbo,poc->pbc", dprod, u_t).reshape(n, n, *lead, th, tw, c)
     # the input transform's adjoint: BT^T dV BT per tile, then the tiles' shared last
     # row/column folded onto the next tile's first (shifted pads on the tile grid)
     dtile = _pass(bt.T, _pass(bt.T, dv, 0), 1)
