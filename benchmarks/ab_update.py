@@ -13,18 +13,29 @@ sides then run one after the other in each round, free on every core, the order 
 every round (rounds a minute or two apart see nearly one machine state; more rounds
 for a noisy one).
 
+With `--persistent` each side's processes live for the whole run (each checkout's own
+lockstep workers, `ppo_throughput --serve`): set up and compiled once, then every round
+times one update of each side, the sides in turn on every core (`--devices D` > 1: one
+process of D host devices a side; one device: one process of `--seeds` seeds pinned to
+each core a side), the order swapped every round. Rounds are seconds apart and cost no
+compilation, so more of them fit; the two sides never run at once.
+
     git worktree add /tmp/before HEAD~1
     python benchmarks/ab_update.py --before /tmp/before --after . --seeds 3 --rounds 4
     python benchmarks/ab_update.py --before /tmp/before --after . --seeds 5 --devices 5
+    python benchmarks/ab_update.py --before /tmp/before --after . --seeds 5 --devices 5 \
+        --persistent --rounds 6
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +78,45 @@ def summarize(rounds: list[dict]) -> dict:
             "speedup": statistics.median(p["speedup"] for p in per)}
 
 
+def checkout_module(checkout: str, side: str):
+    """`checkout`'s own `benchmarks/ppo_throughput.py`, loaded under a name of its own (so
+    both sides' can live in the driver); its `_Worker`s start that checkout's processes."""
+    path = Path(checkout).resolve() / "benchmarks" / "ppo_throughput.py"
+    spec = importlib.util.spec_from_file_location(f"ppo_throughput_{side}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    if not hasattr(mod, "_Worker"):
+        raise SystemExit(f"--{side} {checkout}: its ppo_throughput has no lockstep workers "
+                         "(before session 15); run without --persistent")
+    return mod
+
+
+def persistent_workers(mod, network: str, seeds: int, devices: int, cores: list[int]):
+    """A side's long-lived workers: one process of `devices` host devices, or with one
+    device a process of `seeds` seeds pinned to each core."""
+    if devices > 1:
+        return mod._start([mod._Worker("jax", network, seeds, devices=devices)])
+    return mod._start([mod._Worker("jax", network, seeds, 1, c) for c in cores])
+
+
+def persistent_rounds(step, rounds: int, pause_s: float = 0.5) -> list[dict]:
+    """`rounds` rounds of `step(side) -> [seconds per process]`, the sides in turn, the
+    first side alternating; each side's time a round is its slowest process's (the
+    processes of a side run at once)."""
+    out = []
+    for r in range(rounds):
+        order = ("before", "after") if r % 2 == 0 else ("after", "before")
+        times = {}
+        for side in order:
+            time.sleep(pause_s)  # the other side's idle threads stop spinning
+            times[side] = {"update_s": [max(step(side))]}
+        out.append({**times, "order": list(order)})
+        s = summarize(out[-1:])
+        print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
+              f"update, {s['speedup']:.3f}x", flush=True)
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--before", help="checkout of the code before the change (required)")
@@ -78,6 +128,8 @@ def main(argv=None) -> None:
                          "turn on every core instead of side by side on a core each)")
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--updates", type=int, default=3, help="timed updates per process")
+    ap.add_argument("--persistent", action="store_true",
+                    help="long-lived workers compiled once, the sides in turn every round")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -116,7 +168,15 @@ def main(argv=None) -> None:
         return json.loads(text.strip().splitlines()[-1])
 
     rounds = []
-    for r in range(args.rounds):
+    if args.persistent:
+        mods = {side: checkout_module(getattr(args, side), side) for side in ("before", "after")}
+        workers = {side: persistent_workers(mods[side], args.network, args.seeds, args.devices,
+                                            cores) for side in mods}
+        rounds = persistent_rounds(lambda side: mods[side]._step(workers[side]), args.rounds)
+        for ws in workers.values():
+            for w in ws:
+                w.close()
+    for r in range(0 if args.persistent else args.rounds):
         pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
         if in_turn:  # one process at a time, every core; the first side alternates
             order = ("before", "after") if r % 2 == 0 else ("after", "before")
@@ -131,7 +191,8 @@ def main(argv=None) -> None:
         print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
               f"update, {s['speedup']:.3f}x", flush=True)
     res = {"network": args.network, "seeds": args.seeds, "devices": args.devices,
-           "layout": "in turn, every core" if in_turn else "side by side, a core each",
+           "layout": ("persistent workers in turn, every core" if args.persistent
+                      else "in turn, every core" if in_turn else "side by side, a core each"),
            **summarize(rounds),
            "raw": rounds}
     print(f"median over {args.rounds} rounds: before {res['before_s']:.2f} s, after "

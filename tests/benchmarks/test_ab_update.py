@@ -52,3 +52,25 @@ def test_bad_seed_or_device_counts_are_refused(capsys):
     with pytest.raises(SystemExit):
         ab_update.main(["--before", ".", "--after", ".", "--devices", "0"])
     assert "--devices 0: both must be at least 1" in capsys.readouterr().err
+
+
+def test_persistent_rounds_alternate_the_first_side_and_take_a_sides_slowest_process():
+    calls = []
+    times = {"before": [[2.0, 3.0], [4.0, 1.0]], "after": [[1.0, 1.5], [2.0, 2.0]]}
+
+    def step(side):
+        calls.append(side)
+        return times[side][sum(c == side for c in calls) - 1]
+
+    rounds = ab_update.persistent_rounds(step, 2, pause_s=0.0)
+    assert calls == ["before", "after", "after", "before"]
+    assert [r["order"] for r in rounds] == [["before", "after"], ["after", "before"]]
+    s = ab_update.summarize(rounds)
+    assert [p["speedup"] for p in s["rounds"]] == pytest.approx([3.0 / 1.5, 4.0 / 2.0])
+
+
+def test_persistent_mode_refuses_a_checkout_without_lockstep_workers(tmp_path):
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "ppo_throughput.py").write_text("X = 1\n")
+    with pytest.raises(SystemExit, match="no lockstep workers"):
+        ab_update.checkout_module(str(tmp_path), "before")
