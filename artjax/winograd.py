@@ -164,17 +164,16 @@ def _input_tiles(x: jax.Array, m: int) -> jax.Array:
 
 
 def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
-    """(2, 2, C, O) -> (n*n, C, O): G g G^T for every channel pair. As sums of the four
-    (C, O) taps (`_lincomb`), not an einsum: XLA:CPU ran the einsum as a product with a
-    (.., 2)-shaped side at a few GFLOP/s, and with PPO's minibatch taken in parts
-    (`ppo.minibatch_gradient`) it runs once a part."""
+    """(2, 2, C, O) -> (n*n, C, O): G g G^T for every channel pair, as two `_pass`es (sums
+    of the (C, O) taps), not an einsum: XLA:CPU ran the einsum as a product with a (.., 2)-
+    shaped side at a few GFLOP/s, and with PPO's minibatch taken in parts
+    (`ppo.minibatch_gradient`) it runs once a part (twice: the backward pass builds the
+    swapped-channel points too). As n*n separately stacked double sums it took 0.16 ms
+    for the 64 -> 128 channel kernel at m = 6, 0.09 ms as passes (one core)."""
     _, g, _ = _MATRICES[m]
     n = m + 1
     c, o = kernel.shape[-2:]
-    rows = [[_lincomb(g[a], [kernel[0, ll], kernel[1, ll]]) for ll in range(2)]
-            for a in range(n)]
-    return jnp.stack([_lincomb(g[b], rows[a]) for a in range(n) for b in range(n)]).reshape(
-        n * n, c, o)
+    return _pass(g, _pass(g, kernel, 0), 1).reshape(n * n, c, o)
 
 
 def _kernel_points_adjoint(du: jax.Array, m: int) -> jax.Array:
