@@ -111,10 +111,15 @@ def persistent_rounds(step, rounds: int, pause_s: float = 0.5) -> list[dict]:
             time.sleep(pause_s)  # the other side's idle threads stop spinning
             times[side] = {"update_s": [max(step(side))]}
         out.append({**times, "order": list(order)})
-        s = summarize(out[-1:])
-        print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
-              f"update, {s['speedup']:.3f}x", flush=True)
+        print_round(out)
     return out
+
+
+def print_round(rounds: list[dict]) -> None:
+    """The latest round's line."""
+    s = summarize(rounds[-1:])
+    print(f"round {len(rounds)}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
+          f"update, {s['speedup']:.3f}x", flush=True)
 
 
 def main(argv=None) -> None:
@@ -167,7 +172,7 @@ def main(argv=None) -> None:
             raise SystemExit(f"round {r + 1}: the {side} process exited {proc.returncode}")
         return json.loads(text.strip().splitlines()[-1])
 
-    rounds = []
+    rounds: list[dict] = []
     if args.persistent:
         mods = {side: checkout_module(getattr(args, side), side) for side in ("before", "after")}
         workers = {side: persistent_workers(mods[side], args.network, args.seeds, args.devices,
@@ -176,20 +181,19 @@ def main(argv=None) -> None:
         for ws in workers.values():
             for w in ws:
                 w.close()
-    for r in range(0 if args.persistent else args.rounds):
-        pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
-        if in_turn:  # one process at a time, every core; the first side alternates
-            order = ("before", "after") if r % 2 == 0 else ("after", "before")
-            out = {side: result(r, side, start(side, None)) for side in order}
-            rounds.append({**out, "order": list(order)})
-        else:
-            procs = {side: start(side, core)
-                     for side, core in zip(("before", "after"), pair, strict=True)}
-            out = {side: result(r, side, proc) for side, proc in procs.items()}
-            rounds.append({**out, "cores": {"before": pair[0], "after": pair[1]}})
-        s = summarize(rounds[-1:])
-        print(f"round {r + 1}: before {s['before_s']:.2f} s, after {s['after_s']:.2f} s an "
-              f"update, {s['speedup']:.3f}x", flush=True)
+    else:  # fresh processes every round
+        for r in range(args.rounds):
+            pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
+            if in_turn:  # one process at a time, every core; the first side alternates
+                order = ("before", "after") if r % 2 == 0 else ("after", "before")
+                out = {side: result(r, side, start(side, None)) for side in order}
+                rounds.append({**out, "order": list(order)})
+            else:
+                procs = {side: start(side, core)
+                         for side, core in zip(("before", "after"), pair, strict=True)}
+                out = {side: result(r, side, proc) for side, proc in procs.items()}
+                rounds.append({**out, "cores": {"before": pair[0], "after": pair[1]}})
+            print_round(rounds)
     res = {"network": args.network, "seeds": args.seeds, "devices": args.devices,
            "layout": ("persistent workers in turn, every core" if args.persistent
                       else "in turn, every core" if in_turn else "side by side, a core each"),
