@@ -114,10 +114,14 @@ def winograd_layers(net, obs_shape: tuple[int, ...]) -> list[dict]:
             for layer in conv_layers(net, obs_shape) if layer["algorithm"] == "winograd"]
 
 
-def jax_updater(network: str, seeds: int, devices: int = 1):
+def jax_updater(network: str, seeds: int, devices: int = 1,
+                compiler_options: dict | None = None):
     """`(row, update)`: the run's description and a function that runs one PPO update of
     `seeds` seeds vmapped (split over `devices` host devices, padded to a multiple of them)
-    and returns its wall time. The first call compiles."""
+    and returns its wall time. The first call compiles, unless `compiler_options` (XLA
+    options, {} for the defaults) are given: the update is then compiled here, ahead of
+    time, with them (`benchmarks/xla_options.py`). `update.state()` is the seeds' train
+    state after the updates so far."""
     import jax
     import jax.numpy as jnp
 
@@ -136,12 +140,16 @@ def jax_updater(network: str, seeds: int, devices: int = 1):
     keys = parallel.shard(jnp.stack([jax.random.PRNGKey(s) for s in range(total)]), devices)
     box = [parallel.jit_over_seeds(jax.vmap(trainer.init), devices)(keys)]
     chunk = parallel.jit_over_seeds(jax.vmap(trainer.run_chunk), devices)
+    if compiler_options is not None:
+        chunk = chunk.lower(box[0]).compile(compiler_options=compiler_options)
 
     def update() -> float:
         t0 = time.perf_counter()
         box[0], m = chunk(box[0])
         jax.block_until_ready(m)
         return time.perf_counter() - t0
+
+    update.state = lambda: box[0]
 
     row = {"impl": "jax" if devices == 1 else f"jax, {devices} devices", "network": network,
            "seeds": seeds, "devices": devices, "padded_seeds": total,
