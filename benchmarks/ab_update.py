@@ -99,13 +99,18 @@ def persistent_workers(mod, network: str, seeds: int, devices: int, cores: list[
     return mod._start([mod._Worker("jax", network, seeds, 1, c) for c in cores])
 
 
+def side_order(r: int) -> tuple[str, str]:
+    """Round r's order when the sides run in turn: the first side alternates."""
+    return ("before", "after") if r % 2 == 0 else ("after", "before")
+
+
 def persistent_rounds(step, rounds: int, pause_s: float = 0.5) -> list[dict]:
     """`rounds` rounds of `step(side) -> [seconds per process]`, the sides in turn, the
     first side alternating; each side's time a round is its slowest process's (the
     processes of a side run at once)."""
     out = []
     for r in range(rounds):
-        order = ("before", "after") if r % 2 == 0 else ("after", "before")
+        order = side_order(r)
         times = {}
         for side in order:
             time.sleep(pause_s)  # the other side's idle threads stop spinning
@@ -185,7 +190,7 @@ def main(argv=None) -> None:
         for r in range(args.rounds):
             pair = (cores[0], cores[1]) if r % 2 == 0 else (cores[1], cores[0])
             if in_turn:  # one process at a time, every core; the first side alternates
-                order = ("before", "after") if r % 2 == 0 else ("after", "before")
+                order = side_order(r)
                 out = {side: result(r, side, start(side, None)) for side in order}
                 rounds.append({**out, "order": list(order)})
             else:
