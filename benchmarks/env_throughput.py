@@ -70,7 +70,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
 from benchmarks.machine_info import cpu_model  # noqa: E402
 from benchmarks.peers import jumanji_pacman  # noqa: E402
-from benchmarks.peers.usar_numpy import make_vector  # noqa: E402
 
 
 def _checksum(x: jax.Array) -> jax.Array:
@@ -153,6 +152,10 @@ def _time_jitted(run, num_envs: int, num_steps: int, repeats: int) -> dict:
 
 
 def time_numpy(num_envs: int, num_steps: int, repeats: int) -> dict:
+    # imported here: the peer is a gymnasium VectorEnv, and `jax_runner` (which
+    # scale_throughput.py borrows on GPU images without gymnasium) needs none of it
+    from benchmarks.peers.usar_numpy import make_vector
+
     venv = make_vector(num_envs, seed=0)
     rng = np.random.default_rng(0)
     _, info = venv.reset(seed=0)

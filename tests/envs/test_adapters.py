@@ -62,3 +62,31 @@ def test_vector_env_autoresets_in_the_same_step():
     assert ended >= 16
     with pytest.raises(ValueError, match="invalid actions"):
         venv.step(np.full(16, 9))
+
+
+def test_envs_and_the_trainer_import_without_gymnasium():
+    """The environments are pure JAX: only the adapters need gymnasium (imported on first
+    use), so a GPU image without it can still step and train (benchmarks/gpu_check.sh)."""
+    import subprocess
+    import sys
+
+    from tests.artjax.helpers import child_env
+
+    code = (
+        "import sys; sys.modules['gymnasium'] = None\n"
+        "import jax, envs, artjax.train, artjax.cli\n"
+        "env = envs.make('usar')\n"
+        "obs, state = env.reset(jax.random.PRNGKey(0), env.default_params)\n"
+        "env.step(jax.random.PRNGKey(1), state, 0, env.default_params)\n"
+        "try:\n"
+        "    envs.to_gymnasium\n"
+        "except ModuleNotFoundError as e:\n"
+        "    print('refused:', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=child_env(), capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "refused: envs.to_gymnasium needs gymnasium" in out.stdout
+    assert "pip install 'gymnasium>=1.2'" in out.stdout
+    with pytest.raises(AttributeError, match="no attribute 'to_gym'"):
+        envs.to_gym  # noqa: B018
