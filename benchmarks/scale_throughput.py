@@ -2,7 +2,8 @@
 
 Run by `benchmarks/gpu_check.sh` on a GPU; on the CPU at small sizes as a smoke test. The
 parts, in order, each a row printed (and written to `--json`) as soon as it is done, so a
-run cut short by its time limit keeps what it measured:
+run cut short by its time limit keeps what it measured (the order: every env's stepping,
+the first env's PPO, the CNN rows, the other envs' PPO):
 
 - `env`: random legal actions in one jitted scan over `vmap(step)`, `--num-envs` envs a
   seed x `--seeds` seeds, for each of `--envs`;
@@ -118,16 +119,18 @@ def _peak_bytes(dev) -> int | None:
 
 
 def _parts(args) -> list[tuple[str, callable]]:
-    parts = []
-    for name in args.envs.split(","):
-        parts.append((f"env {name}",
-                      lambda n=name: env_steps(n, args.num_envs, args.seeds, args.steps)))
-        parts.append((f"ppo {name}",
-                      lambda n=name: ppo_steps(n, args.ppo_envs, args.seeds, args.updates)))
-    for alg in [a for a in args.cnn_algorithms.split(",") if a]:
-        parts.append((f"cnn {alg}", lambda a=alg: cnn_steps(a, args.cnn_seeds, args.updates,
-                                                       args.cnn_envs)))
-    return parts
+    """The parts in the order they run: every env's stepping (quick to compile), the first
+    env's PPO, the CNN rows, then the other envs' PPO, so that a run cut short by the
+    deadline has measured a bit of everything before the rest."""
+    names = args.envs.split(",")
+    env_parts = [(f"env {n}", lambda n=n: env_steps(n, args.num_envs, args.seeds, args.steps))
+                 for n in names]
+    ppo_parts = [(f"ppo {n}", lambda n=n: ppo_steps(n, args.ppo_envs, args.seeds, args.updates))
+                 for n in names]
+    cnn_parts = [(f"cnn {a}", lambda a=a: cnn_steps(a, args.cnn_seeds, args.updates,
+                                                     args.cnn_envs))
+                 for a in args.cnn_algorithms.split(",") if a]
+    return env_parts + ppo_parts[:1] + cnn_parts + ppo_parts[1:]
 
 
 def _row_line(r: dict) -> str:

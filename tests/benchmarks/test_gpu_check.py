@@ -66,8 +66,8 @@ def test_parts_past_the_deadline_are_skipped_and_listed(tmp_path, capsys):
     path = tmp_path / "rows.json"
     rows = scale_throughput.main(["--envs", "usar,pacman", "--deadline-s", "-1",
                                   "--json", str(path)])
-    assert [r["part"] for r in rows] == ["env usar", "ppo usar", "env pacman",
-                                         "ppo pacman", "cnn im2col", "cnn winograd"]
+    assert [r["part"] for r in rows] == ["env usar", "env pacman", "ppo usar",
+                                         "cnn im2col", "cnn winograd", "ppo pacman"]
     assert all(r["skipped"].startswith("skipped") for r in rows)
     assert json.loads(path.read_text())["rows"] == rows
     assert capsys.readouterr().out.count("skipped:") == 6
@@ -88,10 +88,10 @@ def test_a_failing_part_is_reported_and_the_rest_still_run(tmp_path, monkeypatch
                                "--json", str(path)])
     assert e.value.code == 1
     rows = json.loads(path.read_text())["rows"]
-    assert [r["part"] for r in rows] == ["env usar", "ppo usar", "env navigation",
+    assert [r["part"] for r in rows] == ["env usar", "env navigation", "ppo usar",
                                          "ppo navigation"]
-    assert rows[1]["error"] == "RuntimeError: no such kernel"
-    assert rows[2]["steps_per_s"] == 1.0
+    assert rows[2]["error"] == rows[3]["error"] == "RuntimeError: no such kernel"
+    assert rows[1]["steps_per_s"] == 1.0
 
 
 def test_an_unknown_conv_algorithm_is_refused_before_any_part():
