@@ -26,20 +26,17 @@ has_gpu() { "$1" -c "import jax, sys; sys.exit(0 if jax.default_backend() == 'gp
   >/dev/null 2>&1; }
 has_jax() { "$1" -c "import jax" >/dev/null 2>&1; }
 
-PY=""
-if [ -n "${PYTHON:-}" ]; then
-  PY=$PYTHON
-else
+first_python() {  # the first of the candidates for which "$1 CANDIDATE" succeeds
+  local cand
   for cand in .venv/bin/python python3 python; do
-    command -v "$cand" >/dev/null 2>&1 || [ -x "$cand" ] || continue
-    if has_gpu "$cand"; then PY=$cand; break; fi
+    if command -v "$cand" >/dev/null 2>&1 && "$1" "$cand"; then echo "$cand"; return 0; fi
   done
-  if [ -z "$PY" ] && [ "${GPU_CHECK_ALLOW_CPU:-0}" = 1 ]; then
-    for cand in .venv/bin/python python3 python; do
-      command -v "$cand" >/dev/null 2>&1 || [ -x "$cand" ] || continue
-      if has_jax "$cand"; then PY=$cand; break; fi
-    done
-  fi
+  return 1
+}
+
+PY=${PYTHON:-$(first_python has_gpu)}
+if [ -z "$PY" ] && [ "${GPU_CHECK_ALLOW_CPU:-0}" = 1 ]; then
+  PY=$(first_python has_jax)
 fi
 if [ -z "$PY" ]; then
   echo "gpu_check: no Python here has a JAX with a GPU backend (tried .venv/bin/python," \

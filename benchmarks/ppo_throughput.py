@@ -76,6 +76,15 @@ def add_flop_rates(row: dict, peak: float) -> None:
         row, row["steps_per_s"], peak)
 
 
+def forwards_per_step(num_epochs: int) -> int:
+    """Forward passes of both towers an env step costs, counting a backward pass as two:
+    1 a rollout step (the actor while acting, the critic after the loop), 3 x epochs for
+    the update's forward and backward. The critic on `final_obs` runs on the truncated
+    entries only (USAR truncates at 500 steps: at most batch/500 of them, 0.1% of a
+    forward), so it is left out."""
+    return 1 + 3 * num_epochs
+
+
 def split_seeds(seeds: int, parts: int) -> list[int]:
     """`seeds` over `parts` processes as evenly as possible, the first ones one more."""
     return [seeds // parts + (i < seeds % parts) for i in range(parts)]
@@ -161,11 +170,7 @@ def jax_updater(network: str, seeds: int, devices: int = 1,
            # every layer run by Winograd and its tile (results_section reads them; rows
            # from before session 19 carry the 7x7x64 layer's `winograd_tile` instead)
            "winograd_layers": winograd_layers(net, env.observation_shape),
-           # 1 forward of both towers a rollout step (the actor while acting, the critic
-           # after the loop), 3 x epochs for the update's forward and backward; the critic
-           # on `final_obs` runs on the truncated entries only (USAR truncates at 500
-           # steps: at most batch/500 of them, 0.1% of a forward), so it is left out.
-           "flops_per_step_factor": 1 + 3 * cfg.ppo.num_epochs}
+           "flops_per_step_factor": forwards_per_step(cfg.ppo.num_epochs)}
     return row, update
 
 
@@ -193,7 +198,7 @@ def torch_updater(network: str):
     row = {"impl": f"torch {torch.__version__}", "network": network, "seeds": 1,
            "batch_size": ppo.num_envs * ppo.steps,
            "flops_forward": count_flops(net, (17, 17, 3), 7), "hidden": list(net.hidden),
-           "flops_per_step_factor": 1 + 3 * ppo.epochs}
+           "flops_per_step_factor": forwards_per_step(ppo.epochs)}
     return row, ppo.update
 
 

@@ -44,6 +44,7 @@ from artjax import config as C  # noqa: E402
 from artjax.networks import count_flops  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 from benchmarks.env_throughput import jax_runner  # noqa: E402
+from benchmarks.ppo_throughput import forwards_per_step  # noqa: E402
 
 
 def env_steps(name: str, num_envs: int, seeds: int, steps: int) -> dict:
@@ -101,9 +102,8 @@ def cnn_steps(algorithm: str, seeds: int, updates: int, num_envs: int = 64) -> d
     env = envs.make("usar")
     first, per_update = _time_ppo(env, cfg, updates)
     steps_per_s = seeds * cfg.ppo.batch_size / per_update
-    # one forward of both towers a rollout step, 3 x epochs for the update (ppo_throughput)
     flops = count_flops(net, env.observation_shape, env.num_actions)
-    flops_per_s = flops * (1 + 3 * cfg.ppo.num_epochs) * steps_per_s
+    flops_per_s = flops * forwards_per_step(cfg.ppo.num_epochs) * steps_per_s
     return {"what": "cnn", "env": "usar", "network": f"authors_cnn ({algorithm})",
             "envs": cfg.ppo.num_envs * seeds, "seeds": seeds, "steps_per_s": steps_per_s,
             "update_s": per_update, "compile_s": first - per_update,

@@ -24,7 +24,7 @@ def __getattr__(name: str):
     try:
         from envs import adapters
     except ModuleNotFoundError as e:
-        if e.name != "gymnasium" and not (e.name or "").startswith("gymnasium."):
+        if (e.name or "").split(".")[0] != "gymnasium":
             raise
         raise ModuleNotFoundError(
             f"envs.{name} needs gymnasium, which is not installed: `pip install "

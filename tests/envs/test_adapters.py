@@ -1,10 +1,14 @@
 """gymnasium adapters: check_env, invalid actions, the vector env's auto-reset."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs
+from tests.artjax.helpers import child_env
 
 
 @pytest.mark.parametrize("name", ["usar", "navigation"])
@@ -67,11 +71,6 @@ def test_vector_env_autoresets_in_the_same_step():
 def test_envs_and_the_trainer_import_without_gymnasium():
     """The environments are pure JAX: only the adapters need gymnasium (imported on first
     use), so a GPU image without it can still step and train (benchmarks/gpu_check.sh)."""
-    import subprocess
-    import sys
-
-    from tests.artjax.helpers import child_env
-
     code = (
         "import sys; sys.modules['gymnasium'] = None\n"
         "import jax, envs, artjax.train, artjax.cli\n"
