@@ -1,5 +1,5 @@
 """Shared test set-up: JAX on the CPU, a persistent compilation cache for the session,
-and LLVM's optimisation level 1 for XLA:CPU.
+and two XLA:CPU flags that make compiling cheaper.
 
 Many tests build the same tiny trainer afresh (new closures, so new jit caches); the
 persistent cache recognises the identical programs and skips their recompilation.
@@ -12,8 +12,17 @@ EPYC CI-sized machine, cold: a tiny PPO chunk compiles in 4.3 s instead of 6.3-8
 trainer, ART and authors'-teacher tests take 116 s instead of 137 s. (Level 0 compiles
 faster still, but its code runs far slower where a test does real work: the authors' CNN
 teacher over 64 USAR episodes took 437 s instead of 30 s.)
-Child processes that the tests start inherit the flag (`tests.artjax.helpers.child_env`),
-so parent and child compile alike. Set XLA_FLAGS with your own level to override it.
+`--xla_cpu_use_fusion_emitters=false` has XLA:CPU fuse and emit its loops the older way
+(its element-wise emitter, not the MLIR fusion emitters): the same HLO from JAX, fused a
+little differently (a tiny PPO chunk: 269 fusions instead of 346) and built faster. Cold,
+on the same machine, one after the other: a tiny PPO chunk compiles in 2.1 s instead of
+3.1 s (three runs each); test_baselines.py and test_methods.py take 124 s instead of 183 s.
+Fused sums may round differently in the last bit (RESULTS.md, session 21), so the
+bit-exactness checks compare programs built alike, as they always did: both sides in this
+process or in its children. test_train.py runs its determinism test once more with the
+fusion emitters on, the code users get.
+Child processes that the tests start inherit the flags (`tests.artjax.helpers.child_env`),
+so parent and child compile alike. Set either flag in XLA_FLAGS to override it.
 The cache lives in the temp dir between runs: a second run on one machine is warm, so time
 the suite with ARTJAX_TEST_COMPILE_CACHE set to an empty dir to see what CI pays.
 """
@@ -23,9 +32,10 @@ import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=1").strip()
+for _flag, _value in (("xla_backend_optimization_level", "1"),
+                      ("xla_cpu_use_fusion_emitters", "false")):
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -194,17 +194,18 @@ def test_conv_algorithms_give_the_same_network():
         nets = {a: ActorCritic(C.NetworkConfig(kind="authors_cnn", hidden=hidden,
                                                conv_algorithm=a), 7)
                 for a in ("im2col", "winograd", "auto")}
-        params = nets["im2col"].init(jax.random.PRNGKey(0), obs[:1])
+        params = jax.jit(nets["im2col"].init)(jax.random.PRNGKey(0), obs[:1])
 
         def loss(p, net):
             logits, v = net.apply(p, obs)
             return jnp.sum(jax.nn.log_softmax(logits)[:, 0]) + jnp.sum(v ** 2)
 
-        ref_out = nets["im2col"].apply(params, obs)
-        ref_grad = jax.grad(loss)(params, nets["im2col"])
+        # each its own program (op by op, the CNN took seconds to dispatch)
+        ref_out = jax.jit(nets["im2col"].apply)(params, obs)
+        ref_grad = jax.jit(jax.grad(loss), static_argnums=1)(params, nets["im2col"])
         for a in ("winograd", "auto"):
-            assert (jax.tree.map(jnp.shape, nets[a].init(jax.random.PRNGKey(0), obs[:1]))
-                    == jax.tree.map(jnp.shape, params))
+            shapes = jax.eval_shape(nets[a].init, jax.random.PRNGKey(0), obs[:1])
+            assert jax.tree.map(jnp.shape, shapes) == jax.tree.map(jnp.shape, params)
             out = jax.jit(nets[a].apply)(params, obs)
             grad = jax.jit(jax.grad(loss), static_argnums=1)(params, nets[a])
             for x, y in zip(jax.tree.leaves((out, grad)), jax.tree.leaves((ref_out, ref_grad)),

@@ -1,5 +1,7 @@
 """The jitted-function API: determinism, tracing once, vmaps over seeds and tasks, learning."""
 
+import subprocess
+import sys
 from dataclasses import replace
 
 import chex
@@ -11,7 +13,7 @@ import pytest
 import envs
 from artjax import config as C
 from artjax.train import METRIC_NAMES, make_train
-from tests.artjax.helpers import tiny_config
+from tests.artjax.helpers import child_env, tiny_config
 
 
 def test_train_is_a_pure_function_of_the_key():
@@ -29,6 +31,22 @@ def test_train_is_a_pure_function_of_the_key():
     # Different seeds differ.
     assert not np.array_equal(m1["total_loss"][0], m1["total_loss"][1])
 
+
+
+@pytest.mark.timeout(300)
+def test_the_fusion_emitters_users_get_are_deterministic_too():
+    """The suite compiles with XLA:CPU's fusion emitters off (tests/conftest.py, for
+    speed); the determinism test above once more in a fresh process with them on, XLA's
+    default and what users run."""
+    env = child_env()
+    env["XLA_FLAGS"] = " ".join(
+        [f for f in env["XLA_FLAGS"].split() if "xla_cpu_use_fusion_emitters" not in f]
+        + ["--xla_cpu_use_fusion_emitters=true"])
+    test = f"{__file__}::test_train_is_a_pure_function_of_the_key"
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", test],
+                         env=env, capture_output=True, text=True, timeout=280)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "1 passed" in res.stdout
 
 def test_run_chunk_traces_once():
     env = envs.make("navigation")

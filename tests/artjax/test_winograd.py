@@ -77,18 +77,22 @@ def test_values_and_gradients_equal_the_direct_convolution(m, shape):
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(sum(shape) + m), 3)
     x = jax.random.normal(k1, shape)
     kernel = jax.random.normal(k2, (2, 2, shape[-1], 6))
-    y = winograd.conv2x2(x, kernel, m)
-    ref = direct(x, kernel)
+    cot = jax.random.normal(k3, (*shape[:-3], shape[-3] - 1, shape[-2] - 1, 6))
+
+    @jax.jit  # one program per case: op by op, the references took 3x as long to dispatch
+    def compare(x, kernel, cot):
+        def grads(conv, x, k, c):
+            return jax.grad(lambda x, k: jnp.sum(conv(x, k) * c), argnums=(0, 1))(x, k)
+
+        ours = lambda x, k: winograd.conv2x2(x, k, m)  # noqa: E731
+        ax, ak = jnp.abs(x), jnp.abs(kernel)
+        return (ours(x, kernel), direct(x, kernel), direct(ax, ak), grads(ours, x, kernel, cot),
+                grads(direct, x, kernel, cot), grads(direct, ax, ak, jnp.abs(cot)))
+
+    y, ref, value_scale, g_ours, g_theirs, g_scales = compare(x, kernel, cot)
     assert y.shape == (*shape[:-3], shape[-3] - 1, shape[-2] - 1, 6)
-    bound = rounding_bound(m, direct(jnp.abs(x), jnp.abs(kernel)))
-    np.testing.assert_allclose(y, ref, rtol=0, atol=bound)
-    cot = jax.random.normal(k3, ref.shape)
-    ours = jax.jit(jax.grad(lambda x, k: jnp.sum(winograd.conv2x2(x, k, m) * cot),
-                            argnums=(0, 1)))(x, kernel)
-    theirs = jax.grad(lambda x, k: jnp.sum(direct(x, k) * cot), argnums=(0, 1))(x, kernel)
-    scales = jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(cot)),
-                      argnums=(0, 1))(jnp.abs(x), jnp.abs(kernel))
-    for a, b, scale in zip(ours, theirs, scales, strict=True):
+    np.testing.assert_allclose(y, ref, rtol=0, atol=rounding_bound(m, value_scale))
+    for a, b, scale in zip(g_ours, g_theirs, g_scales, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=rounding_bound(m, scale))
 
 
@@ -123,8 +127,9 @@ def test_under_vmap_each_member_is_as_alone():
     m = winograd.tile_for(x.shape[1:])
     assert m == 6
     batched = jax.jit(jax.vmap(member))(x, kernels, cot)
+    member, magnitudes = jax.jit(member), jax.jit(magnitudes)  # alone: a program of its own
     for i in range(3):
-        alone = member(x[i], kernels[i], cot[i])  # op by op: its own rounding
+        alone = member(x[i], kernels[i], cot[i])
         scales = magnitudes(x[i], kernels[i], cot[i])
         for a, b, scale in zip(batched, alone, scales, strict=True):
             # each within the bound of the exact gradient, so within twice it of the other
@@ -139,7 +144,7 @@ def test_blocks_are_the_output_in_block_layout():
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(11), 3)
     x = jax.random.normal(k1, (2, 3, 7, 10, 4))  # output 6 x 9: 2 x 3 blocks of 3 x 3
     kernel = jax.random.normal(k2, (2, 2, 4, 5))
-    y = winograd.conv2x2(x, kernel, m)
+    y = jax.jit(winograd.conv2x2, static_argnums=2)(x, kernel, m)
 
     def to_blocks(y):  # (..., th m, tw m, O) -> (m, m, ..., th, tw, O)
         *lead, h, w, o = y.shape
@@ -156,11 +161,13 @@ def test_blocks_are_the_output_in_block_layout():
         return jax.grad(lambda x, k: jnp.sum(winograd.conv2x2_blocks(x, k, m) * to_blocks(c)),
                         argnums=(0, 1))(x, k)
 
-    ours = jax.jit(member)(x, kernel, cot)
-    theirs = jax.grad(lambda x, k: jnp.sum(direct(x, k) * cot), argnums=(0, 1))(x, kernel)
+    batched = jax.jit(jax.vmap(member, in_axes=(0, None, 0)))(x, kernel, cot)
+    member = jax.jit(member)
+    ours = member(x, kernel, cot)
+    theirs = jax.jit(jax.grad(lambda x, k: jnp.sum(direct(x, k) * cot), argnums=(0, 1)))(
+        x, kernel)
     for a, b in zip(ours, theirs, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
-    batched = jax.jit(jax.vmap(member, in_axes=(0, None, 0)))(x, kernel, cot)
     for i in range(2):
         alone = member(x[i], kernel, cot[i])
         np.testing.assert_allclose(batched[0][i], alone[0], rtol=1e-5, atol=1e-5)
@@ -174,18 +181,23 @@ def test_one_tile_blocks_and_their_gradient():
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(12), 3)
     x = jax.random.normal(k1, (4, 7, 7, 8))
     kernel = jax.random.normal(k2, (2, 2, 8, 5))
-    blocks = winograd.conv2x2_blocks(x, kernel)
-    assert blocks.shape == (6, 6, 4, 1, 1, 5)
-    ref = direct(x, kernel)
-    np.testing.assert_allclose(blocks[:, :, :, 0, 0].transpose(2, 0, 1, 3), ref,
-                               rtol=0, atol=rounding_bound(6, direct(jnp.abs(x), jnp.abs(kernel))))
-    cot = jax.random.normal(k3, blocks.shape)
-    ours = jax.grad(lambda x, k: jnp.sum(winograd.conv2x2_blocks(x, k) * cot),
-                    argnums=(0, 1))(x, kernel)
+    cot = jax.random.normal(k3, (6, 6, 4, 1, 1, 5))
     ref_cot = cot[:, :, :, 0, 0].transpose(2, 0, 1, 3)
-    theirs = jax.grad(lambda x, k: jnp.sum(direct(x, k) * ref_cot), argnums=(0, 1))(x, kernel)
-    scales = jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(ref_cot)),
-                      argnums=(0, 1))(jnp.abs(x), jnp.abs(kernel))
+
+    @jax.jit
+    def compare(x, kernel):
+        def grads(conv, x, k, c):
+            return jax.grad(lambda x, k: jnp.sum(conv(x, k) * c), argnums=(0, 1))(x, k)
+
+        ax, ak = jnp.abs(x), jnp.abs(kernel)
+        return (winograd.conv2x2_blocks(x, kernel), direct(x, kernel), direct(ax, ak),
+                grads(winograd.conv2x2_blocks, x, kernel, cot),
+                grads(direct, x, kernel, ref_cot), grads(direct, ax, ak, jnp.abs(ref_cot)))
+
+    blocks, ref, value_scale, ours, theirs, scales = compare(x, kernel)
+    assert blocks.shape == (6, 6, 4, 1, 1, 5)
+    np.testing.assert_allclose(blocks[:, :, :, 0, 0].transpose(2, 0, 1, 3), ref,
+                               rtol=0, atol=rounding_bound(6, value_scale))
     for a, b, scale in zip(ours, theirs, scales, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=rounding_bound(6, scale))
 
