@@ -69,6 +69,11 @@ def rounding_bound(m, scale):
     return np.finfo(np.float32).eps * winograd.error_growth(m) * float(jnp.max(scale))
 
 
+def _grads(conv, x, kernel, cot):
+    """d/dx and d/dkernel of sum(conv(x, kernel) * cot)."""
+    return jax.grad(lambda x, k: jnp.sum(conv(x, k) * cot), argnums=(0, 1))(x, kernel)
+
+
 @pytest.mark.parametrize("m", winograd.TILES)
 @pytest.mark.parametrize("shape", [(2, 7, 7, 5), (3, 8, 6, 4), (2, 2, 10, 9, 3), (4, 2, 2, 6),
                                    (3, 7, 7, 64)])
@@ -81,13 +86,10 @@ def test_values_and_gradients_equal_the_direct_convolution(m, shape):
 
     @jax.jit  # one program per case: op by op, the references took 3x as long to dispatch
     def compare(x, kernel, cot):
-        def grads(conv, x, k, c):
-            return jax.grad(lambda x, k: jnp.sum(conv(x, k) * c), argnums=(0, 1))(x, k)
-
         ours = lambda x, k: winograd.conv2x2(x, k, m)  # noqa: E731
         ax, ak = jnp.abs(x), jnp.abs(kernel)
-        return (ours(x, kernel), direct(x, kernel), direct(ax, ak), grads(ours, x, kernel, cot),
-                grads(direct, x, kernel, cot), grads(direct, ax, ak, jnp.abs(cot)))
+        return (ours(x, kernel), direct(x, kernel), direct(ax, ak), _grads(ours, x, kernel, cot),
+                _grads(direct, x, kernel, cot), _grads(direct, ax, ak, jnp.abs(cot)))
 
     y, ref, value_scale, g_ours, g_theirs, g_scales = compare(x, kernel, cot)
     assert y.shape == (*shape[:-3], shape[-3] - 1, shape[-2] - 1, 6)
@@ -186,13 +188,10 @@ def test_one_tile_blocks_and_their_gradient():
 
     @jax.jit
     def compare(x, kernel):
-        def grads(conv, x, k, c):
-            return jax.grad(lambda x, k: jnp.sum(conv(x, k) * c), argnums=(0, 1))(x, k)
-
         ax, ak = jnp.abs(x), jnp.abs(kernel)
         return (winograd.conv2x2_blocks(x, kernel), direct(x, kernel), direct(ax, ak),
-                grads(winograd.conv2x2_blocks, x, kernel, cot),
-                grads(direct, x, kernel, ref_cot), grads(direct, ax, ak, jnp.abs(ref_cot)))
+                _grads(winograd.conv2x2_blocks, x, kernel, cot),
+                _grads(direct, x, kernel, ref_cot), _grads(direct, ax, ak, jnp.abs(ref_cot)))
 
     blocks, ref, value_scale, ours, theirs, scales = compare(x, kernel)
     assert blocks.shape == (6, 6, 4, 1, 1, 5)
