@@ -34,14 +34,14 @@ def test_train_is_a_pure_function_of_the_key():
 
 
 @pytest.mark.timeout(300)
-def test_the_fusion_emitters_users_get_are_deterministic_too():
-    """The suite compiles with XLA:CPU's fusion emitters off (tests/conftest.py, for
-    speed); the determinism test above once more in a fresh process with them on, XLA's
-    default and what users run."""
+def test_xla_defaults_users_get_are_deterministic_too():
+    """The suite compiles with cheaper XLA:CPU flags (tests/conftest.py, for speed); the
+    determinism test above once more in a fresh process with XLA's own defaults, what
+    users run."""
     env = child_env()
-    env["XLA_FLAGS"] = " ".join(
-        [f for f in env["XLA_FLAGS"].split() if "xla_cpu_use_fusion_emitters" not in f]
-        + ["--xla_cpu_use_fusion_emitters=true"])
+    env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split()
+                                if "optimization_level" not in f and "fusion_emitters" not in f)
+    env["ARTJAX_TEST_XLA_DEFAULTS"] = "1"
     test = f"{__file__}::test_train_is_a_pure_function_of_the_key"
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", test],
                          env=env, capture_output=True, text=True, timeout=280)
