@@ -32,7 +32,6 @@ def test_train_is_a_pure_function_of_the_key():
     assert not np.array_equal(m1["total_loss"][0], m1["total_loss"][1])
 
 
-
 @pytest.mark.timeout(300)
 def test_xla_defaults_users_get_are_deterministic_too():
     """The suite compiles with cheaper XLA:CPU flags (tests/conftest.py, for speed); the
@@ -47,6 +46,7 @@ def test_xla_defaults_users_get_are_deterministic_too():
                          env=env, capture_output=True, text=True, timeout=280)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "1 passed" in res.stdout
+
 
 def test_run_chunk_traces_once():
     env = envs.make("navigation")

@@ -120,11 +120,10 @@ def test_under_vmap_each_member_is_as_alone():
     cot = jax.random.normal(k3, (3, 5, 6, 6, 8))
 
     def member(x, k, c):
-        return jax.grad(lambda x, k: jnp.sum(winograd.conv2x2(x, k) * c), argnums=(0, 1))(x, k)
+        return _grads(winograd.conv2x2, x, k, c)
 
     def magnitudes(x, k, c):  # the rounding bound's scale of each gradient
-        return jax.grad(lambda x, k: jnp.sum(direct(x, k) * jnp.abs(c)),
-                        argnums=(0, 1))(jnp.abs(x), jnp.abs(k))
+        return _grads(direct, jnp.abs(x), jnp.abs(k), jnp.abs(c))
 
     m = winograd.tile_for(x.shape[1:])
     assert m == 6
@@ -166,8 +165,7 @@ def test_blocks_are_the_output_in_block_layout():
     batched = jax.jit(jax.vmap(member, in_axes=(0, None, 0)))(x, kernel, cot)
     member = jax.jit(member)
     ours = member(x, kernel, cot)
-    theirs = jax.jit(jax.grad(lambda x, k: jnp.sum(direct(x, k) * cot), argnums=(0, 1)))(
-        x, kernel)
+    theirs = jax.jit(_grads, static_argnums=0)(direct, x, kernel, cot)
     for a, b in zip(ours, theirs, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
     for i in range(2):
