@@ -22,7 +22,8 @@ the emitters on or off (session 23).
 Fused sums may round differently in the last bit without the emitters (RESULTS.md, session
 21); the bit-exactness checks compare programs built alike (both sides in this process or
 in its children), and test_train.py runs its determinism test once more with XLA's own
-defaults (ARTJAX_TEST_XLA_DEFAULTS=1 leaves both flags out), the code users get.
+defaults (ARTJAX_TEST_XLA_DEFAULTS=1 takes both flags out of XLA_FLAGS, inherited ones
+included), the code users get.
 Child processes that the tests start inherit the flags (`tests.artjax.helpers.child_env`),
 so parent and child compile alike. Set either flag in XLA_FLAGS to override it.
 The cache lives in the temp dir between runs: a second run on one machine is warm, so time
@@ -35,9 +36,14 @@ import tempfile
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 _FLAGS = (("xla_backend_optimization_level", "1"), ("xla_cpu_use_fusion_emitters", "false"))
-for _flag, _value in () if os.environ.get("ARTJAX_TEST_XLA_DEFAULTS") == "1" else _FLAGS:
-    if _flag not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
+if os.environ.get("ARTJAX_TEST_XLA_DEFAULTS") == "1":  # XLA's own values: drop any set
+    os.environ["XLA_FLAGS"] = " ".join(
+        f for f in os.environ.get("XLA_FLAGS", "").split() if not any(n in f for n, _ in _FLAGS))
+else:
+    for _flag, _value in _FLAGS:
+        _set = os.environ.get("XLA_FLAGS", "")
+        if _flag not in _set:
+            os.environ["XLA_FLAGS"] = f"{_set} --{_flag}={_value}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

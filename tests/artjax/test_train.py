@@ -37,10 +37,7 @@ def test_xla_defaults_users_get_are_deterministic_too():
     """The suite compiles with cheaper XLA:CPU flags (tests/conftest.py, for speed); the
     determinism test above once more in a fresh process with XLA's own defaults, what
     users run."""
-    env = child_env()
-    env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split()
-                                if "optimization_level" not in f and "fusion_emitters" not in f)
-    env["ARTJAX_TEST_XLA_DEFAULTS"] = "1"
+    env = {**child_env(), "ARTJAX_TEST_XLA_DEFAULTS": "1"}  # conftest drops the test flags
     test = f"{__file__}::test_train_is_a_pure_function_of_the_key"
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", test],
                          env=env, capture_output=True, text=True, timeout=280)
