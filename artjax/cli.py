@@ -131,14 +131,14 @@ def cmd_reproduce(args) -> int:
             f"{', '.join(PARTS + PLANNED + tuple(ALIASES))}"
         )
     _enable_compile_cache()
-    from artjax import reference
+    from artjax.paper import reference
 
     out = Path(args.out)
     scale = SCALES[args.scale]
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     print(f"artjax reproduce --scale {args.scale} -> {out}/")
-    from artjax import progress
+    from artjax.run import progress
 
     job = _plan(only, scale, out)
     todo = sum(r.done_steps < r.member_steps for r in job.runs.values())
@@ -156,25 +156,25 @@ def cmd_reproduce(args) -> int:
                           log=lambda s: print(s, flush=True))
             print(f"[teachers] wrote {out / 'authors_teachers.md'}")
         elif part == "table_d":
-            from artjax import table_d
+            from artjax.paper import table_d
 
             path = table_d.run(out, log=lambda s: print(s, flush=True))
             print(f"[table_d] wrote {path}")
         elif part == "fig8":
-            from artjax import report
+            from artjax.paper import report
 
             path = report.plot_fig8(out)
             print(f"[fig8] wrote {path}" if path else
                   "[fig8] needs the fig3 (or fig11) tables and table_d first")
         elif part == "fig6":
-            from artjax import runner
+            from artjax.run import runner
 
             try:
                 _reproduce_rubble(scale, out)
             except runner.RunError as e:
                 raise SystemExit(f"artjax reproduce [fig6/usar10]: {e}") from None
         elif part in COMPARE_PARTS:
-            from artjax import runner
+            from artjax.run import runner
 
             for env, methods, figure, advice_figure, table in COMPARE_PARTS[part]:
                 try:
@@ -186,7 +186,7 @@ def cmd_reproduce(args) -> int:
     missing = [p for p in PLANNED if p not in only]
     if missing and not args.only:
         print(f"not available yet: {', '.join(missing)}")
-    from artjax import report
+    from artjax.paper import report
 
     path = report.write(out, args.scale, not_available=PLANNED,
                         timings=_add_timings(out / "reproduce_times.json", timings))
@@ -216,8 +216,8 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
                        names: tuple[str, str, str]) -> None:
     """`methods` on one env (finished runs, e.g. of another part, are skipped), then the
     part's figure and table."""
-    from artjax import compare
     from artjax import config as C
+    from artjax.paper import compare
 
     where = out / env
     base = _scaled_base(env, scale, where)
@@ -233,7 +233,8 @@ def _reproduce_compare(part: str, env: str, methods: list[str], scale: dict, out
 
 def _plan(only: list[str], scale: dict, out: Path):
     """Every run the parts in `only` train, for the job's progress line."""
-    from artjax import compare, progress, rubble_sweep, teachers
+    from artjax.paper import compare, rubble_sweep
+    from artjax.run import progress, teachers
 
     job = progress.Job()
     for part in only:
@@ -265,7 +266,7 @@ def _scaled_base(env: str, scale: dict, where: Path):
 
 def _reproduce_rubble(scale: dict, out: Path) -> None:
     """Fig. 6 and 7: the three methods' four-task sweeps on USAR with 10 rubble."""
-    from artjax import rubble_sweep
+    from artjax.paper import rubble_sweep
 
     where = out / rubble_sweep.ENV
     base = _scaled_base(rubble_sweep.ENV, scale, where)
@@ -324,7 +325,7 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def cmd_train(args) -> int:
     from artjax import config as C
-    from artjax import runner
+    from artjax.run import runner
 
     try:
         if args.resume:
@@ -352,7 +353,7 @@ def cmd_train(args) -> int:
 
 def cmd_teacher(args) -> int:
     from artjax import config as C
-    from artjax import runner, teachers
+    from artjax.run import runner, teachers
 
     try:
         cfg = teachers.teacher_config(args.env, args.task, args.total_steps or 0,
@@ -370,8 +371,9 @@ def cmd_teacher(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from artjax import compare, runner
     from artjax import config as C
+    from artjax.paper import compare
+    from artjax.run import runner
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in methods if m not in C.METHODS]
@@ -397,7 +399,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from artjax import evaluate, runner
+    from artjax.run import evaluate, runner
 
     if args.episodes <= 0:
         raise SystemExit("artjax evaluate: --episodes must be positive")
@@ -419,8 +421,8 @@ def cmd_plot(args) -> int:
     """Redraw a figure from metric files alone (no training, no teacher evaluation)."""
     import json
 
-    from artjax import compare, curves, plots
     from artjax import config as C
+    from artjax.paper import compare, curves, plots
 
     where = Path(args.dir)
     if (where / "metrics.jsonl").exists():  # one run: its return curve
@@ -440,7 +442,7 @@ def cmd_plot(args) -> int:
                          f"{', '.join(found) or 'none'})")
     first = C.load(where / methods[0] / "config.json")
     if first.sweep_tasks:  # reward sweeps (Fig. 6/7): a panel per task, and the evaluation
-        from artjax import rubble_sweep
+        from artjax.paper import rubble_sweep
 
         path = rubble_sweep.write(where, methods)
         drawn = [p for p in ("fig6.png", "fig7.png") if (where / p).exists()]
@@ -545,7 +547,7 @@ ENV_DISTRIBUTED = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_
 def _join_processes(argv: list[str]) -> None:
     """`train --coordinator/--num-processes/--process-id` (or the JAX_* variables): join
     the other processes before JAX does anything else."""
-    from artjax import parallel
+    from artjax.run import parallel
 
     def num(name):
         v = _flag(argv, name)
@@ -597,7 +599,7 @@ def main(argv=None) -> int:
         scale = _flag(argv, "--scale") or "cpu"
         devices = SCALES.get(scale, {}).get("devices", 1)
     if devices > 1:
-        from artjax import parallel
+        from artjax.run import parallel
 
         parallel.configure_host_devices(devices)
     if argv and argv[0] == "train":

@@ -44,7 +44,7 @@ class NetworkConfig:
     `one_hot`: one-hot every channel of grid observations instead of raw integer codes.
     `conv_algorithm`: how the 2x2 convolutions are computed, the same function either way
     up to float32 rounding: `im2col` (one matrix product of the four shifted views),
-    `winograd` (F(m x m, 2 x 2) minimal filtering, `artjax.winograd`: F(6x6, 2x2) on the
+    `winograd` (F(m x m, 2 x 2) minimal filtering, `artjax.nn.winograd`: F(6x6, 2x2) on the
     authors' CNN's last layer, 2.94x fewer multiply-adds, F(7x7, 2x2) on its second, 3.06x)
     or `auto`: Winograd where it measured faster on the CPU (layers tiled whole by
     `winograd.tile_for`'s m of 3 or 6 with at least 64 input channels, or of 7 with at

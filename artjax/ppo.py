@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import PPOConfig
-from artjax.networks import CONV_KINDS, ActorCritic
+from artjax.nn.networks import CONV_KINDS, ActorCritic
 from envs.core import first_half
 
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import NetworkConfig, RewardModelConfig
-from artjax.networks import _dense, encode_observation
+from artjax.nn.networks import _dense, encode_observation
 
 NONZERO_EPS = 1e-6  # |target| above this counts as a non-zero (sparse-reward event) sample
 

@@ -27,7 +27,7 @@ from artjax import ppo
 from artjax.advising import advice_prob, mix_actions
 from artjax.config import RunConfig
 from artjax.methods import NoAdvice, make_method
-from artjax.networks import ActorCritic
+from artjax.nn.networks import ActorCritic
 
 # Per-update metrics written by the runner, in this order.
 METRIC_NAMES = (
@@ -274,7 +274,7 @@ def make_network(env, config: RunConfig) -> ActorCritic:
 
 def make_train(env, config: RunConfig, teacher=None) -> Trainer:
     """Build the trainer of `config` for `env` (validate the config first). Advising
-    methods need a `teacher` (`artjax.teachers.load_teacher`)."""
+    methods need a `teacher` (`artjax.run.teachers.load_teacher`)."""
     source = env.task(teacher.task) if teacher is not None else None
     return Trainer(
         env=env, config=config, network=make_network(env, config),

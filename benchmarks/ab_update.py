@@ -41,7 +41,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.run.parallel.FLAG
 
 
 def one(checkout: str, network: str, seeds: int, updates: int, devices: int = 1) -> dict:

@@ -46,7 +46,7 @@ import jax.numpy as jnp  # noqa: E402
 import envs  # noqa: E402
 from artjax import config as C  # noqa: E402
 from artjax import methods as methods_lib  # noqa: E402
-from artjax import teachers  # noqa: E402
+from artjax.run import teachers  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 
 METHODS = ("no_advice", "non_adaptive", "art", "iaa", "kickstarting", "distill_reward",

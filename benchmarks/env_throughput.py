@@ -56,7 +56,7 @@ if __name__ == "__main__" and "--pin-core" in sys.argv:
     PINNED = True
 
 if __name__ == "__main__" and _devices_in(sys.argv) > 1:
-    _flag = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+    _flag = "--xla_force_host_platform_device_count"  # artjax.run.parallel.FLAG
     os.environ["XLA_FLAGS"] = (f"{os.environ.get('XLA_FLAGS', '')} "
                                f"{_flag}={_devices_in(sys.argv)}").strip()
 

@@ -9,7 +9,7 @@ apart and excluded from steps/s. FLOPs per env step = forward FLOPs x (1 rollout
 against this machine's float32 matmul peak measured in the same run: the nominal FLOPs
 (convolutions counted as direct ones) and, for the JAX side, the products it executes
 (fewer: the authors' CNN's second and last layers run by Winograd's F(7x7, 2x2) and
-F(6x6, 2x2), `artjax.winograd`).
+F(6x6, 2x2), `artjax.nn.winograd`).
 
     python benchmarks/ppo_throughput.py                  # both regimes
     python benchmarks/ppo_throughput.py --regimes objects --updates 4
@@ -93,7 +93,7 @@ def split_seeds(seeds: int, parts: int) -> list[int]:
 def host_devices_env(devices: int) -> dict:
     """The environment of a child process that should see `devices` host devices (they
     exist only if XLA hears of them before it starts)."""
-    from artjax import parallel
+    from artjax.run import parallel
 
     env = dict(os.environ)
     if devices > 1:
@@ -115,8 +115,8 @@ def network_config(network: str):
 def winograd_layers(net, obs_shape: tuple[int, ...]) -> list[dict]:
     """The convolutions a network runs by Winograd (`networks.conv_layers`): each one's
     input (H, W, C), output channels and tile m."""
-    from artjax import winograd
-    from artjax.networks import conv_layers
+    from artjax.nn import winograd
+    from artjax.nn.networks import conv_layers
 
     return [{"input": list(layer["input"]), "out": layer["out"],
              "m": winograd.tile_for(layer["input"])}
@@ -136,8 +136,8 @@ def jax_updater(network: str, seeds: int, devices: int = 1,
 
     import envs
     from artjax import config as C
-    from artjax import parallel
-    from artjax.networks import count_flops
+    from artjax.nn.networks import count_flops
+    from artjax.run import parallel
     from artjax.train import make_train
 
     cfg = C.preset("usar")
@@ -189,7 +189,7 @@ def torch_updater(network: str):
     """`(row, update)` for the torch peer (2 threads), as `jax_updater`."""
     import torch
 
-    from artjax.networks import count_flops
+    from artjax.nn.networks import count_flops
     from benchmarks.peers import ppo_torch
 
     torch.set_num_threads(2)

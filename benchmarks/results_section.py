@@ -156,7 +156,7 @@ def _winograd_text(part: dict) -> str:
     """The convolutions the run's JAX CNN rows ran by Winograd and their tiles: rows from
     before session 19 carry no `winograd_layers` and ran only the 7x7x64 layer so, by
     their `winograd_tile` (rows from before F(6x6, 2x2), session 17, carry none: F(3x3))."""
-    from artjax import winograd
+    from artjax.nn import winograd
 
     jax_rows = [r for r in part.get("rows", [])
                 if r.get("network") == "authors_cnn" and not r["impl"].startswith("torch")]

@@ -45,7 +45,8 @@ def collect(env, params, teacher, key, steps, num_envs=64):
 def main() -> int:
     import envs
     from artjax import config as C
-    from artjax import reward_model, teachers
+    from artjax import reward_model
+    from artjax.run import teachers
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--teacher", required=True, help="a USAR source-task teacher run directory")

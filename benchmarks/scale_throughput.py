@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
 from artjax import config as C  # noqa: E402
-from artjax.networks import count_flops  # noqa: E402
+from artjax.nn.networks import count_flops  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 from benchmarks.env_throughput import jax_runner  # noqa: E402
 from benchmarks.ppo_throughput import forwards_per_step  # noqa: E402

@@ -43,7 +43,7 @@ from benchmarks.ppo_throughput import add_flop_rates  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 PARTS = ("env", "ppo", "art", "skiing")
-HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.parallel.FLAG
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"  # artjax.run.parallel.FLAG
 
 
 def machine(note: str = "") -> dict:

@@ -5,7 +5,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from artjax import config as C
-from artjax import parallel, runner
+from artjax.run import parallel, runner
 
 
 def tiny_config(out="runs/tiny", **run) -> C.RunConfig:

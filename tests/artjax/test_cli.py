@@ -48,7 +48,7 @@ def test_envs_lists_tasks(capsys):
 
 @pytest.mark.timeout(300)
 def test_plot_redraws_from_metric_files_alone(tmp_path):
-    from artjax import runner
+    from artjax.run import runner
     from tests.artjax.helpers import tiny_config
 
     runner.run(tiny_config(tmp_path / "cmp" / "no_advice"), progress=False)

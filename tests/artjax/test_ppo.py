@@ -9,7 +9,7 @@ import numpy as np
 import envs
 from artjax import config as C
 from artjax import ppo
-from artjax.networks import ActorCritic
+from artjax.nn.networks import ActorCritic
 from artjax.train import make_train
 
 

@@ -10,8 +10,8 @@ import jax
 import pytest
 
 import envs
-from artjax import authors_teachers
-from artjax.evaluate import evaluate_policy, summarise
+from artjax.paper import authors_teachers
+from artjax.run.evaluate import evaluate_policy, summarise
 
 pytestmark = pytest.mark.slow
 

@@ -525,8 +525,8 @@ def test_gymnasium_check_env_and_render():
 
 def test_the_authors_shipped_policies_play_as_measured():
     """Their avoider and chaser behave here as SPEC.md measured them (target task)."""
-    from artjax import authors_teachers
-    from artjax.evaluate import evaluate_policy
+    from artjax.paper import authors_teachers
+    from artjax.run.evaluate import evaluate_policy
 
     if not authors_teachers.default_dir().is_dir():
         pytest.skip("shared/data/authors-teachers not found next to the checkout")

@@ -60,7 +60,7 @@ def test_importing_the_library_does_not_start_jax_and_skiing_asks_for_its_flag()
         import os, warnings
         warnings.simplefilter("error")
         from jax._src import xla_bridge
-        import envs, artjax.cli, artjax.runner, artjax.compare, artjax.report
+        import envs, artjax.cli, artjax.run.runner, artjax.paper.compare, artjax.paper.report
         assert not xla_bridge.backends_are_initialized(), "an import started JAX"
         env = envs.make("skiing", num_workers=1)
         assert env.sequential_schedule
