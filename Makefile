@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test reproduce lint lock bench clean
+.PHONY: install test test-fast reproduce lint lock bench clean
 
 install: $(STAMP)
 
@@ -19,7 +19,11 @@ $(STAMP): pyproject.toml constraints.txt
 test: install
 	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15 tests
 
-# The main job at a CPU-friendly scale: every part of the paper that exists so far.
+# The suite without its slow end-to-end tests (those marked `slow`).
+test-fast: install
+	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not slow" tests
+
+# The main job at a CPU-friendly scale: every figure and table of the paper.
 reproduce: install
 	$(BIN)/artjax reproduce --scale cpu --out results
 

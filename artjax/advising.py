@@ -18,31 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from artjax.config import AdviceConfig, ConfigError
-
-DECAYS = ("adr", "ads")
-COINS = ("env", "batch")
-LOG_PROBS = ("student", "sampled", "mixture", "teacher")
-
-
-def validate(cfg: AdviceConfig, prefix: str = "advice.") -> None:
-    """Raise ConfigError naming the bad field of an AdviceConfig."""
-    for name, allowed in (("decay", DECAYS), ("coin", COINS), ("log_prob", LOG_PROBS)):
-        if getattr(cfg, name) not in allowed:
-            raise ConfigError(
-                f"{prefix}{name}: unknown value {getattr(cfg, name)!r}; use one of "
-                f"{', '.join(allowed)}"
-            )
-    for name in ("initial_rate", "iftp"):
-        if not 0.0 <= getattr(cfg, name) <= 1.0:
-            raise ConfigError(f"{prefix}{name}: a probability in [0, 1], got {getattr(cfg, name)}")
-    if not 0.0 < cfg.adr <= 1.0:
-        raise ConfigError(f"{prefix}adr: the per-step decay rate must be in (0, 1], got {cfg.adr}")
-    if cfg.ads < 0:
-        raise ConfigError(f"{prefix}ads: the per-step decrement must be >= 0, got {cfg.ads}")
-    for name in ("burn_in", "cutoff"):
-        if getattr(cfg, name) < 0:
-            raise ConfigError(f"{prefix}{name}: must be >= 0, got {getattr(cfg, name)}")
+from artjax.config import AdviceConfig
 
 
 def advice_prob(cfg: AdviceConfig, t: jax.Array) -> jax.Array:

@@ -1,4 +1,4 @@
-"""Run configuration: frozen dataclasses, presets from SPEC.md, validation, JSON round trip.
+"""Run configuration: frozen dataclasses, validation, JSON round trip (presets: `presets`).
 
 Everything is validated on the host before anything compiles, with errors that name the
 field and the fix. Schedules are piecewise-linear in environment steps, as RLlib's
@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
+
+import envs
 
 METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art", "art_joint", "finetune",
            "kickstarting", "distill_reward", "iaa")
@@ -25,7 +27,10 @@ ADAPTING_METHODS = ("art", "art_joint")
 NETWORKS = ("mlp", "cnn", "authors_cnn", "objects")
 MEMBER_LOOPS = ("auto", "vmap", "map")
 CONV_ALGORITHMS = ("auto", "im2col", "winograd")
-PRESET_ENVS = ("navigation", "usar", "usar10", "pacman", "skiing")
+# The advice schedule's options (`AdviceConfig`; `artjax.advising` implements them).
+DECAYS = ("adr", "ads")
+COINS = ("env", "batch")
+LOG_PROBS = ("student", "sampled", "mixture", "teacher")
 
 
 class ConfigError(ValueError):
@@ -48,7 +53,7 @@ class NetworkConfig:
     authors' CNN's last layer, 2.94x fewer multiply-adds, F(7x7, 2x2) on its second, 3.06x)
     or `auto`: Winograd where it measured faster on the CPU (layers tiled whole by
     `winograd.tile_for`'s m of 3 or 6 with at least 64 input channels, or of 7 with at
-    least 32: the authors' CNN's second and last layers, `networks.conv_algorithm`),
+    least 32: the authors' CNN's second and last layers, `nn.conv.conv_algorithm`),
     im2col elsewhere. The authors' CNN's first layer (convolution, ReLU and pool in one,
     `Conv2x2ReLUPool`) always takes the im2col product.
     """
@@ -286,123 +291,19 @@ class RunConfig:
         return self.num_chunks * self.chunk_updates * self.ppo.batch_size
 
 
-# --- presets (SPEC.md "PPO (code)") ----------------------------------------------------------
-def preset(env: str) -> RunConfig:
-    """The settings SPEC.md gives for an env (unknown envs: a ConfigError listing them)."""
-    nav_ppo = PPOConfig(
-        lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
-        num_epochs=3, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
-    )
-    # USAR's network: the cheapest measured to learn its target task (issue 3, item 7;
-    # benchmarks/RESULTS.md, session 13): `objects` 32x32 reached 0.92 mean return over 5
-    # seeds at 4M steps and 1.03 at 7M (64x64: 0.91 / 1.06 at 2.4x the FLOPs; 16x16 and
-    # one layer of 32 reached 0.9 only at 6-7M, with seeds stuck near 0.75).
-    usar_ppo = PPOConfig(
-        lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
-        num_epochs=4, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(32, 32)),
-    )
-    presets = {
-        "navigation": RunConfig(
-            env="navigation",
-            total_steps=300_000,
-            ppo=nav_ppo,
-            advice=AdviceConfig(burn_in=0, iftp=0.8, decay="adr", adr=0.999997, cutoff=300_000),
-            adapt=AdaptConfig(
-                start=40_000, window=3_000, every=4_000, iterations=500,
-                teacher_ppo=replace(nav_ppo, lr=1e-4, entropy_coef=0.012),
-            ),
-            reward_model=RewardModelConfig(teacher_steps=20_480, buffer_size=65_536),
-        ),
-        "usar": RunConfig(
-            env="usar",
-            total_steps=3_000_000,
-            ppo=usar_ppo,
-            advice=AdviceConfig(
-                burn_in=100_000, initial_rate=0.0, iftp=1.0, decay="adr", adr=0.9999985,
-                cutoff=1_200_000,
-            ),
-            adapt=AdaptConfig(
-                start=100_000, window=30_000, every=5_000, iterations=150,
-                teacher_ppo=replace(usar_ppo, lr=1.5e-3),
-            ),
-            reward_model=RewardModelConfig(teacher_steps=65_536, buffer_size=131_072),
-        ),
-    }
-    # USAR 10 rubble keeps the 64x64 `objects` MLP its results were measured with (the
-    # narrower USAR network was not checked on it).
-    usar10_ppo = replace(usar_ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4)),
-                         network=NetworkConfig(kind="objects", hidden=(64, 64)))
-    presets["usar10"] = replace(
-        presets["usar"], env="usar10", task="rubble_0.5", teacher_task="teacher",
-        ppo=usar10_ppo,
-        advice=AdviceConfig(burn_in=0, iftp=0.5, decay="ads", ads=5e-7, cutoff=1_000_000),
-        adapt=replace(presets["usar"].adapt,
-                      teacher_ppo=replace(usar_ppo, lr=1.5e-3, network=usar10_ppo.network)),
-    )
-    # Pacman (SPEC.md, the code's values where paper and code differ): 24 binary features,
-    # a 64x64 MLP; batch 1000 = 10 envs x 100 steps, minibatch 100, 10 epochs.
-    pacman_ppo = PPOConfig(
-        lr=1e-3, lr_schedule=((0, 1e-3), (200_000, 5e-5), (500_000, 1e-6)), gae_lambda=0.7,
-        entropy_coef=0.012, entropy_schedule=((0, 0.012), (500_000, 0.006)), num_envs=10,
-        rollout_length=100, minibatch_size=100, num_epochs=10,
-        network=NetworkConfig(kind="mlp", hidden=(64, 64)),
-    )
-    presets["pacman"] = RunConfig(
-        env="pacman", total_steps=1_000_000, ppo=pacman_ppo,
-        advice=AdviceConfig(burn_in=0, iftp=0.83, decay="adr", adr=0.99996, cutoff=40_000),
-        adapt=AdaptConfig(
-            start=1_000, window=2_000, every=500, iterations=150,
-            teacher_ppo=replace(
-                pacman_ppo, lr=6e-4, lr_schedule=((0, 6e-4), (750_000, 5e-5)), gae_lambda=0.8,
-                num_envs=50, minibatch_size=500,
-            ),
-        ),
-        reward_model=RewardModelConfig(network="mlp", teacher_steps=20_000, buffer_size=40_000,
-                                       scale_targets=True),
-        # Baselines in the units of Pacman's returns (hundreds to thousands; USAR's and
-        # navigation's are about 1, the defaults' scale).
-        distill=DistillConfig(scale=1000.0),
-        iaa=IAAConfig(tau=100.0),
-    )
-    # Skiing (SPEC.md; paper Table 2 and the code): lr 1e-3, lambda 1.0, minibatch 256,
-    # 4 epochs, entropy 0.01, an MLP on the 9 RAM features. Batch 4192 = 8 envs x 524 steps,
-    # minibatch 262 (16 per epoch): the authors' 4196 (= 4 x 1049) has no divisor near 256,
-    # and the nearest batch that does keeps their single adaptation: with ILTF 5000 the
-    # trigger fires every 2 updates (t = 8384 k), and k = 12 gives t = 100,608 inside
-    # (TTST, TTST + window) = (100k, 105k), as their 4196 gives 100,704; 4096 (8192 k)
-    # would skip the window and never adapt. 8 envs: the authors' 2 workers x 4 envs.
-    # Advice as the code: p = 1 through the 100k burn-in, then IFTP 1.0 x ADR^(t - BI)
-    # until 2M. Teacher PPO in adaptation: lr 5e-4, clip 0.1, entropy 0.005, TTI 500
-    # (500 x 4192 = 2.1M teacher steps per adaptation, the table's "about 2.1M").
-    ski_ppo = PPOConfig(
-        lr=1e-3, gae_lambda=1.0, entropy_coef=0.01, num_envs=8, rollout_length=524,
-        minibatch_size=262, num_epochs=4, network=NetworkConfig(kind="mlp", hidden=(64, 64)),
-    )
-    presets["skiing"] = RunConfig(
-        env="skiing", total_steps=3_000_000, ppo=ski_ppo,
-        advice=AdviceConfig(initial_rate=1.0, burn_in=100_000, iftp=1.0, decay="adr",
-                            adr=0.999999, cutoff=2_000_000),
-        adapt=AdaptConfig(
-            start=100_000, window=5_000, every=5_000, iterations=500,
-            teacher_ppo=replace(ski_ppo, lr=5e-4, clip=0.1, entropy_coef=0.005),
-        ),
-        # Rewards of 10,000 (source) and 100,000 (target) per gate: fit in units of the
-        # targets' RMS. D_S keeps every student sample up to the adaptation (100,608).
-        reward_model=RewardModelConfig(network="mlp", teacher_steps=41_920,
-                                       buffer_size=131_072, scale_targets=True),
-        # Baselines in the units of Skiing's target returns (100,000 per gate, 8 gates).
-        distill=DistillConfig(scale=100_000.0),
-        iaa=IAAConfig(tau=10_000.0),
-    )
-    if env not in presets:
-        raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")
-    return presets[env]
+def teacher_dir_of(cfg: RunConfig) -> str:
+    """The teacher directory a run's config names for its method ("" for none)."""
+    return cfg.ideal_teacher if cfg.method == "ideal" else cfg.teacher
+
+
+def teacher_task(cfg: RunConfig) -> str:
+    """The task of the teacher a method advises from: the student's own for `ideal`."""
+    return cfg.task if cfg.method == "ideal" else cfg.teacher_task
 
 
 # --- validation ----------------------------------------------------------------------------
 def validate(cfg: RunConfig) -> RunConfig:
     """Raise ConfigError naming the bad field and the fix; return cfg unchanged otherwise."""
-    import envs
 
     if cfg.env not in envs.names():
         raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {', '.join(envs.names())}")
@@ -435,13 +336,31 @@ def validate(cfg: RunConfig) -> RunConfig:
             f"teacher_task: unknown task {cfg.teacher_task!r} for env {cfg.env!r}; known tasks: "
             f"{', '.join(tasks)}"
         )
-    from artjax import advising
-
-    advising.validate(cfg.advice)
+    _validate_advice(cfg.advice)
     _validate_reward_model(cfg)
     _validate_adapt(cfg)
     _validate_baselines(cfg)
     return cfg
+
+
+def _validate_advice(cfg: AdviceConfig, prefix: str = "advice.") -> None:
+    """Raise ConfigError naming the bad field of an AdviceConfig."""
+    for name, allowed in (("decay", DECAYS), ("coin", COINS), ("log_prob", LOG_PROBS)):
+        if getattr(cfg, name) not in allowed:
+            raise ConfigError(
+                f"{prefix}{name}: unknown value {getattr(cfg, name)!r}; use one of "
+                f"{', '.join(allowed)}"
+            )
+    for name in ("initial_rate", "iftp"):
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise ConfigError(f"{prefix}{name}: a probability in [0, 1], got {getattr(cfg, name)}")
+    if not 0.0 < cfg.adr <= 1.0:
+        raise ConfigError(f"{prefix}adr: the per-step decay rate must be in (0, 1], got {cfg.adr}")
+    if cfg.ads < 0:
+        raise ConfigError(f"{prefix}ads: the per-step decrement must be >= 0, got {cfg.ads}")
+    for name in ("burn_in", "cutoff"):
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"{prefix}{name}: must be >= 0, got {getattr(cfg, name)}")
 
 
 def _validate_sweep(cfg: RunConfig, tasks) -> None:

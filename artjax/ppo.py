@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import PPOConfig
-from artjax.nn.networks import CONV_KINDS, ActorCritic
+from artjax.nn.conv import CONV_KINDS
+from artjax.nn.networks import ActorCritic
 from envs.core import first_half
 
 

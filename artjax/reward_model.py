@@ -20,7 +20,8 @@ import jax.numpy as jnp
 import optax
 
 from artjax.config import NetworkConfig, RewardModelConfig
-from artjax.nn.networks import _dense, encode_observation
+from artjax.nn.init import dense
+from artjax.nn.networks import encode_observation
 
 NONZERO_EPS = 1e-6  # |target| above this counts as a non-zero (sparse-reward event) sample
 
@@ -49,8 +50,8 @@ class RewardNet(nn.Module):
         a = jax.nn.one_hot(action, self.num_actions, dtype=jnp.float32)
         x = jnp.concatenate([x, a], axis=-1)
         for h in self.cfg.hidden:
-            x = nn.relu(_dense(h)(x))
-        return _dense(1)(x)[..., 0]
+            x = nn.relu(dense(h)(x))
+        return dense(1)(x)[..., 0]
 
 
 def scale_head(params: Any, factor: jax.Array) -> Any:

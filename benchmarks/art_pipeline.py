@@ -45,7 +45,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import envs  # noqa: E402
 from artjax import config as C  # noqa: E402
-from artjax import methods as methods_lib  # noqa: E402
+from artjax import methods, presets  # noqa: E402
 from artjax.run import teachers  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 
@@ -81,7 +81,7 @@ class CompileLog:
 def bench_config(env_name: str, method: str, updates: int, quick: bool) -> C.RunConfig:
     """The env's preset, one seed, one update per chunk, ART's one adaptation after update 3
     (`quick`: small batches, data and iterations as well)."""
-    cfg = C.preset(env_name)
+    cfg = presets.preset(env_name)
     ppo, adapt, rm = cfg.ppo, cfg.adapt, cfg.reward_model
     if quick:
         ppo = replace(ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2)
@@ -95,13 +95,13 @@ def bench_config(env_name: str, method: str, updates: int, quick: bool) -> C.Run
     return C.validate(cfg)
 
 
-def untrained_teacher(env, cfg: C.RunConfig) -> methods_lib.Teacher:
+def untrained_teacher(env, cfg: C.RunConfig) -> methods.Teacher:
     """A freshly initialised policy with the student's (the preset's) network."""
     trainer = make_train(env, replace(cfg, method="no_advice"))
     obs, state = env.reset(jax.random.PRNGKey(1000), env.task(cfg.teacher_task))
     mask = env.action_mask(state, env.task(cfg.teacher_task))
     params = trainer.network.init(jax.random.PRNGKey(1001), obs[None], mask[None])
-    return methods_lib.Teacher(network=trainer.network, params=params, task=cfg.teacher_task)
+    return methods.Teacher(network=trainer.network, params=params, task=cfg.teacher_task)
 
 
 def get_teacher(env, env_name: str, cfg: C.RunConfig, which: str):
@@ -259,7 +259,7 @@ def split(passes: list[dict]) -> dict:
 def project(env, env_name: str, method: str, sp: dict, teacher, quick: bool) -> dict:
     """The split over the preset's whole schedule (one seed): each of its updates at the
     measured cost of its kind, each adaptation at the measured one."""
-    cfg = C.validate(replace(C.preset(env_name), method=method, seeds=1))
+    cfg = C.validate(replace(presets.preset(env_name), method=method, seeds=1))
     trainer = make_train(env, cfg, teacher)
     counts: dict[str, int] = {}
     for u in range(1, trainer.total_updates + 1):

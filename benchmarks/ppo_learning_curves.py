@@ -37,9 +37,10 @@ def jax_curve(updates: int, seed: int) -> list:
 
     import envs
     from artjax import config as C
+    from artjax import presets
     from artjax.train import make_train
 
-    cfg = C.preset("usar")
+    cfg = presets.preset("usar")
     cfg = C.validate(replace(cfg, total_steps=updates * cfg.ppo.batch_size, chunk_updates=1))
     trainer = make_train(envs.make("usar"), cfg)
     _, m = jax.jit(trainer.train)(jax.random.PRNGKey(seed))

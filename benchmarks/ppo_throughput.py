@@ -106,17 +106,18 @@ def network_config(network: str):
     compact default (its hidden sizes included, so the benchmark follows the default);
     `authors_cnn`, regime (a), the paper's CNN straight into the output layers."""
     from artjax import config as C
+    from artjax import presets
 
     if network == "objects":
-        return C.preset("usar").ppo.network
+        return presets.preset("usar").ppo.network
     return C.NetworkConfig(kind=network, hidden=())
 
 
 def winograd_layers(net, obs_shape: tuple[int, ...]) -> list[dict]:
-    """The convolutions a network runs by Winograd (`networks.conv_layers`): each one's
+    """The convolutions a network runs by Winograd (`nn.conv.conv_layers`): each one's
     input (H, W, C), output channels and tile m."""
     from artjax.nn import winograd
-    from artjax.nn.networks import conv_layers
+    from artjax.nn.conv import conv_layers
 
     return [{"input": list(layer["input"]), "out": layer["out"],
              "m": winograd.tile_for(layer["input"])}
@@ -136,11 +137,12 @@ def jax_updater(network: str, seeds: int, devices: int = 1,
 
     import envs
     from artjax import config as C
+    from artjax import presets
     from artjax.nn.networks import count_flops
     from artjax.run import parallel
     from artjax.train import make_train
 
-    cfg = C.preset("usar")
+    cfg = presets.preset("usar")
     net = network_config(network)
     cfg = C.validate(replace(cfg, seeds=seeds, chunk_updates=1, ppo=replace(cfg.ppo, network=net)))
     env = envs.make("usar")

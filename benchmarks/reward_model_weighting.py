@@ -44,8 +44,7 @@ def collect(env, params, teacher, key, steps, num_envs=64):
 
 def main() -> int:
     import envs
-    from artjax import config as C
-    from artjax import reward_model
+    from artjax import presets, reward_model
     from artjax.run import teachers
 
     ap = argparse.ArgumentParser()
@@ -58,7 +57,7 @@ def main() -> int:
 
     env = envs.make("usar")
     teacher = teachers.load_teacher(args.teacher)
-    base = C.preset("usar").reward_model
+    base = presets.preset("usar").reward_model
     net = reward_model.RewardNet(base, env.num_actions, len(env.observation_shape))
     out = []
     for seed in range(args.seeds):

@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import envs  # noqa: E402
 from artjax import config as C  # noqa: E402
+from artjax import presets
 from artjax.nn.networks import count_flops  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 from benchmarks.env_throughput import jax_runner  # noqa: E402
@@ -80,7 +81,7 @@ def _time_ppo(env, cfg: C.RunConfig, updates: int) -> tuple[float, float]:
 
 
 def ppo_steps(name: str, ppo_envs: int, seeds: int, updates: int) -> dict:
-    cfg = C.preset(name)
+    cfg = presets.preset(name)
     ppo = replace(cfg.ppo, num_envs=ppo_envs)
     if ppo.batch_size % ppo.minibatch_size:
         ppo = replace(ppo, minibatch_size=ppo.rollout_length)
@@ -95,7 +96,7 @@ def ppo_steps(name: str, ppo_envs: int, seeds: int, updates: int) -> dict:
 def cnn_steps(algorithm: str, seeds: int, updates: int, num_envs: int = 64) -> dict:
     """PPO on USAR with the authors' CNN (SPEC.md's USAR settings; `num_envs` 64)
     computing its 2x2 convolutions by `algorithm`."""
-    cfg = C.preset("usar")
+    cfg = presets.preset("usar")
     net = C.NetworkConfig(kind="authors_cnn", hidden=(), conv_algorithm=algorithm)
     cfg = C.validate(replace(cfg, seeds=seeds, chunk_updates=1,
                              ppo=replace(cfg.ppo, network=net, num_envs=num_envs)))

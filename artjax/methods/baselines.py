@@ -24,7 +24,7 @@ from flax import struct
 
 from artjax import ppo
 from artjax.config import ConfigError, RunConfig
-from artjax.methods import FixedTeacher, NoAdvice, Teacher
+from artjax.methods.base import FixedTeacher, NoAdvice, Teacher
 from artjax.nn.networks import ActorCritic
 
 

@@ -211,7 +211,7 @@ def conv2x2_blocks(x: jax.Array, kernel: jax.Array, m: int | None = None) -> jax
     whose output m divides (`divides_output`). Putting the blocks back in place is a
     transpose of the layer's whole output (forward) and of its gradient (backward),
     which XLA:CPU ran at a fraction of memory speed; a consumer that reads the blocks as
-    they are (`networks.BlockDense`: the flatten and first dense layer after the
+    they are (`cpu_kernels.BlockDense`: the flatten and first dense layer after the
     authors' CNN) skips both."""
     return _forward_whole_blocks(x, kernel, m)[0]
 

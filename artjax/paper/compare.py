@@ -18,7 +18,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from artjax import config as config_lib
+import envs
+from artjax import config as C
+from artjax.paper import curves, plots
+from artjax.run import evaluate, launch, runner, teachers
 
 LABELS = {
     "art": "ART", "non_adaptive": "non-adaptive teacher", "ideal": "ideal teacher",
@@ -35,8 +38,8 @@ LABELS = {
 SAME_RUN = {"random": "no_advice"}
 
 
-def method_config(base: config_lib.RunConfig, method: str, out: Path) -> config_lib.RunConfig:
-    return config_lib.validate(replace(base, method=method, out=str(out / method)))
+def method_config(base: C.RunConfig, method: str, out: Path) -> C.RunConfig:
+    return C.validate(replace(base, method=method, out=str(out / method)))
 
 
 def run_dir_of(out: Path, method: str) -> Path:
@@ -50,7 +53,6 @@ def _link_same_run(out: Path, method: str, log=print) -> None:
     if link.is_symlink() and link.readlink() == Path(target):
         return
     if link.exists() or link.is_symlink():
-        from artjax.run import runner
 
         raise runner.RunError(
             f"{link} exists but is not a link to {target}/: {method} is the {target} run "
@@ -59,10 +61,9 @@ def _link_same_run(out: Path, method: str, log=print) -> None:
     log(f"[{method}] is the {target} run (same trainer, same seeds): {link} -> {target}/")
 
 
-def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=print) -> None:
+def run_methods(base: C.RunConfig, methods: list[str], out: Path, log=print) -> None:
     """Train each method (skipping finished runs, resuming stopped ones); a method of
     `SAME_RUN` trains its twin and links to it."""
-    from artjax.run import runner, teachers
 
     for m in methods:
         if m in SAME_RUN:
@@ -80,20 +81,19 @@ def run_methods(base: config_lib.RunConfig, methods: list[str], out: Path, log=p
         tasks = f" x {len(cfg.sweep_tasks)} tasks" if cfg.sweep_tasks else ""
         log(f"[{m}] {'resuming' if resume else 'training'} {cfg.seeds} seeds{tasks} x "
             f"{cfg.total_steps:,} steps -> {run_dir}")
-        runner.run(cfg, resume=resume, log=log)
+        launch.train(cfg, resume=resume, log=log)
 
 
 def _check_same_config(cfg, run_dir: Path, finished: bool = False) -> None:
     """A run directory from a different config is never reused or resumed by mistake. A
     finished run is reused whatever its `devices` (they change no result; resuming a stopped
     run needs its own, as its checkpoint holds the padded seeds)."""
-    from artjax.run import runner
 
     path = run_dir / "config.json"
     if not path.exists():
         return
-    old = config_lib.to_dict(config_lib.load(path))
-    new = config_lib.to_dict(cfg)
+    old = C.to_dict(C.load(path))
+    new = C.to_dict(cfg)
     for name in ("teacher", "ideal_teacher") + (("devices",) if finished else ()):
         old.pop(name, None), new.pop(name, None)  # resolved by the run itself, or no matter
     if old != new:
@@ -104,12 +104,10 @@ def _check_same_config(cfg, run_dir: Path, finished: bool = False) -> None:
         )
 
 
-def teacher_return(cfg: config_lib.RunConfig, method: str, episodes: int, seed: int = 777):
+def teacher_return(cfg: C.RunConfig, method: str, episodes: int, seed: int = 777):
     """Mean return of the teacher a method advises from, on the student's task. Kept in
     the teacher's directory (`teacher_eval.json`, per task, episodes and seed), so the
     figures that share a teacher (Fig. 3, 5 and 12) evaluate it once."""
-    import envs
-    from artjax.run import evaluate, teachers
 
     teacher = teachers.resolve(replace(cfg, method=method))
     cache = Path(teacher.run_dir) / "teacher_eval.json"
@@ -188,22 +186,20 @@ def _timing_lines(out: Path, methods: list[str]) -> list[str]:
     return lines
 
 
-def biased_steps(cfg: config_lib.RunConfig) -> int:
+def biased_steps(cfg: C.RunConfig) -> int:
     """Env steps per seed during which episode returns are survivorship-biased: until
     every env has run a whole episode limit (`num_envs x max_steps`)."""
-    import envs
 
     env = envs.make(cfg.env)
     return cfg.ppo.num_envs * int(env.task(cfg.task).max_steps)
 
 
-def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: int = 500,
+def report(base: C.RunConfig, methods: list[str], out: Path, episodes: int = 500,
            log=print, figure: str = "fig3", advice_figure: str = "fig4",
            table: str = "results") -> Path:
     """Figures (`FIGURE.png`: return; `ADVICE_FIGURE.png`: advice probability, where a
     method advises) and `TABLE.md`/`.json` for the methods of a compare directory; several
     reports (Fig. 3, Fig. 5, Fig. 12) can share one directory of runs."""
-    from artjax.paper import curves, plots
 
     reference, teacher_dir = teacher_return(base, "ideal", episodes)
     source_return, source_dir = teacher_return(base, "non_adaptive", episodes)
@@ -212,7 +208,7 @@ def report(base: config_lib.RunConfig, methods: list[str], out: Path, episodes: 
     min_steps = biased_steps(base)
     plots.plot_returns(out, methods, out / f"{figure}.png", title, reference=refs,
                        labels=LABELS, min_steps=min_steps)
-    advising = [m for m in methods if m in config_lib.ADVISING_METHODS]
+    advising = [m for m in methods if m in C.ADVISING_METHODS]
     figures = f"`{figure}.png` (return)"
     if advising:
         plots.plot_advice(out, advising, out / f"{advice_figure}.png",

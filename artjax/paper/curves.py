@@ -266,7 +266,7 @@ def threshold(reference: float) -> float:
     return reference - (1 - THRESHOLD_FRACTION) * abs(reference)
 
 
-def _stat(per_seed: np.ndarray) -> dict[str, Any]:
+def seed_stats(per_seed: np.ndarray) -> dict[str, Any]:
     per_seed = np.asarray(per_seed, dtype=float)
     ok = np.isfinite(per_seed)
     lo, hi = bootstrap_ci(per_seed)
@@ -303,8 +303,8 @@ def summarise(curves: Curves, reference: float | None = None) -> dict[str, Any]:
         "seeds": list(curves.seeds),
         "n_seeds": n_seeds,
         "n_updates": n_updates,
-        "auc": _stat(np.array([auc(steps, v) for v in values])),
-        "final": _stat(np.array(finals)),
+        "auc": seed_stats(np.array([auc(steps, v) for v in values])),
+        "final": seed_stats(np.array(finals)),
     }
     if reference is not None:
         goal = threshold(reference)
@@ -312,7 +312,7 @@ def summarise(curves: Curves, reference: float | None = None) -> dict[str, Any]:
         for v in values:
             at = np.flatnonzero(np.isfinite(v) & (v >= goal))
             hit.append(float(steps[at[0]]) if at.size else math.nan)
-        stat = _stat(np.array(hit))
+        stat = seed_stats(np.array(hit))
         stat["reached"] = int(np.isfinite(hit).sum())
         stat["threshold"] = float(goal)
         out["steps_to_threshold"] = stat
@@ -348,7 +348,7 @@ def _fmt(x: float, steps: bool = False) -> str:
     return f"{x:,.0f}" if steps else f"{x:.3f}"
 
 
-def _cell(stat: dict[str, Any], steps: bool = False) -> str:
+def cell(stat: dict[str, Any], steps: bool = False) -> str:
     if not math.isfinite(stat["mean"]):
         return "n/a"
     return (f"{_fmt(stat['mean'], steps)} [{_fmt(stat['lo'], steps)}, "
@@ -378,10 +378,10 @@ def _table(summaries: dict[str, dict[str, Any]], reference: float | None,
     cols += ["seeds"]
     lines = [head, "", "| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for m, s in summaries.items():
-        cells = [m, _cell(s["auc"]), _cell(s["final"])]
+        cells = [m, cell(s["auc"]), cell(s["final"])]
         if reference is not None:
             st = s["steps_to_threshold"]
-            cells += [_cell(st, steps=True), f"{st['reached']}/{s['n_seeds']}"]
+            cells += [cell(st, steps=True), f"{st['reached']}/{s['n_seeds']}"]
         cells += [str(s["n_seeds"])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -396,13 +396,13 @@ def results_table(
     return _table(summaries, reference, reference_label, smooth_episodes, min_steps)
 
 
-def _json_safe(x: Any) -> Any:
+def json_safe(x: Any) -> Any:
     if isinstance(x, float):
         return x if math.isfinite(x) else None
     if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
+        return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_json_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     return x
 
 
@@ -435,5 +435,5 @@ def write_results(
         "methods": summaries,
         **(extra_json or {}),
     }
-    (compare_dir / f"{name}.json").write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
+    (compare_dir / f"{name}.json").write_text(json.dumps(json_safe(payload), indent=2) + "\n")
     return path

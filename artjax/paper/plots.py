@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
-from artjax.paper import curves as curves_lib  # noqa: E402
+from artjax.paper import curves  # noqa: E402
 
 COLOURS = {
     "art": "#d62728",
@@ -72,10 +72,10 @@ def _rows(compare_dir: Path, method: str) -> list[dict]:
     run_dir = compare_dir / method
     if not run_dir.is_dir():
         raise ValueError(f"no run directory for method {method!r}: {run_dir} does not exist")
-    return curves_lib.read_rows(run_dir)
+    return curves.read_rows(run_dir)
 
 
-def _axes(title: str, ylabel: str):
+def axes(title: str, ylabel: str):
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     ax.set_title(title)
     ax.set_xlabel("environment steps")
@@ -85,7 +85,7 @@ def _axes(title: str, ylabel: str):
     return fig, ax
 
 
-def _save(fig, out_png: str | Path) -> Path:
+def save(fig, out_png: str | Path) -> Path:
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
@@ -105,12 +105,12 @@ def plot_returns(
     compare_dir = Path(compare_dir)
     names = {**LABELS, **(labels or {})}
     data = {m: _rows(compare_dir, m) for m in methods}  # check every path before drawing
-    fig, ax = _axes(title, "student return")
+    fig, ax = axes(title, "student return")
     for m in methods:
-        c = curves_lib.curves_from_rows(data[m], "return_mean", smooth_episodes,
+        c = curves.curves_from_rows(data[m], "return_mean", smooth_episodes,
                                         source=str(compare_dir / m / "metrics.jsonl"))
-        c = curves_lib.from_step(c, min_steps)
-        mean, lo, hi = curves_lib.band(c)
+        c = curves.from_step(c, min_steps)
+        mean, lo, hi = curves.band(c)
         col = colour(m)
         ax.plot(c.steps, mean, color=col, lw=1.8, label=f"{names.get(m, m)} (n={len(c.seeds)})")
         ax.fill_between(c.steps, lo, hi, color=col, alpha=0.2, lw=0)
@@ -119,7 +119,7 @@ def plot_returns(
                    ls=REFERENCE_STYLES[i % len(REFERENCE_STYLES)], label=f"{label} ({value:.3g})")
     ax.set_xlim(left=0)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
-    return _save(fig, out_png)
+    return save(fig, out_png)
 
 
 def plot_advice(
@@ -131,19 +131,19 @@ def plot_advice(
     compare_dir = Path(compare_dir)
     names = {**LABELS, **(labels or {})}
     data = {m: _rows(compare_dir, m) for m in methods}
-    fig, ax = _axes(title, "advice probability")
+    fig, ax = axes(title, "advice probability")
     drawn = 0
     for m in methods:
         rows = data[m]
-        if not curves_lib.has_metric(rows, "advice_prob"):
+        if not curves.has_metric(rows, "advice_prob"):
             continue
         source = str(compare_dir / m / "metrics.jsonl")
         col = colour(m)
         lw = max(1.0, 2.8 - 0.6 * drawn)  # thinner in turn, so identical schedules stay visible
-        prob = curves_lib.curves_from_rows(rows, "advice_prob", None, source=source)
+        prob = curves.curves_from_rows(rows, "advice_prob", None, source=source)
         ax.plot(prob.steps, _seed_mean(prob.values), color=col, lw=lw, label=names.get(m, m))
-        if curves_lib.has_metric(rows, "advised_fraction"):
-            frac = curves_lib.curves_from_rows(rows, "advised_fraction", None, source=source)
+        if curves.has_metric(rows, "advised_fraction"):
+            frac = curves.curves_from_rows(rows, "advised_fraction", None, source=source)
             ax.plot(frac.steps, _seed_mean(frac.values), color=col, lw=lw * 0.8, ls=":")
         drawn += 1
     if drawn:
@@ -155,7 +155,7 @@ def plot_advice(
                 ha="center", va="center")
     ax.set_xlim(left=0)
     ax.set_ylim(-0.02, 1.05)
-    return _save(fig, out_png)
+    return save(fig, out_png)
 
 
 def _seed_mean(values: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from artjax.paper import aggregate
+from artjax.paper import aggregate, plots
 
 ENVS = ("usar", "pacman", "skiing", "navigation")
 # (env, figure stem, what it shows); the table of the same stem is OUT/ENV/STEM.md
@@ -253,16 +253,15 @@ def plot_fig8(out: Path) -> Path | None:
     points = fig8_points(out)
     if not points:
         return None
-    from artjax.paper import plots
 
-    fig, ax = plots._axes("ART's improvement over its teacher vs reward difference",
+    fig, ax = plots.axes("ART's improvement over its teacher vs reward difference",
                           "(ART final - teacher) / |ideal|")
     for env, d, g in points:
         ax.scatter([d], [g], s=40)
         ax.annotate(env, (d, g), textcoords="offset points", xytext=(5, 5))
     ax.set_xlabel("D_norm")
     ax.set_xscale("log")
-    return plots._save(fig, out / "fig8.png")
+    return plots.save(fig, out / "fig8.png")
 
 
 def _table_body(path: Path) -> str:
@@ -273,7 +272,7 @@ def _table_body(path: Path) -> str:
     return "\n".join(line for line in lines if line.strip() != "# Results").strip()
 
 
-def write(out: Path, scale: str = "cpu", not_available=(), timings: dict | None = None) -> Path:
+def write(out: Path, scale: str = "cpu", timings: dict | None = None) -> Path:
     out = Path(out)
     fig8 = plot_fig8(out)
     parts = [f"# artjax reproduce --scale {scale}: report", "",
@@ -289,9 +288,6 @@ def write(out: Path, scale: str = "cpu", not_available=(), timings: dict | None 
             seconds, count = (t["seconds"], t["invocations"]) if isinstance(t, dict) else (t, 1)
             parts.append(f"| {p} | {seconds:.0f} | {count} |")
         parts.append("")
-    if not_available:
-        parts += [f"Not available yet (their issues have not landed): "
-                  f"{', '.join(not_available)}.", ""]
     parts += ["## Against the paper", "",
               "| claim / reference | ours | verdict | rule |", "|---|---|---|---|"]
     parts += [f"| {c} | {o} | {v} | {r} |" for c, o, v, r in claims(out)]

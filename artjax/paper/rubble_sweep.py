@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from artjax import config as config_lib
-from artjax.paper import curves
+from artjax import config as C
+from artjax.paper import compare, curves, plots
+from artjax.run import evaluate
 
 ENV = "usar10"
 TASKS = ("rubble_0.5", "rubble_0.25", "rubble_0.125", "rubble_0.0625")
@@ -31,16 +32,15 @@ METHODS = ("art", "non_adaptive", "no_advice")
 STATS = (("rubble_removed", "rubble removed (%)"), ("victim_found", "victims found (%)"))
 
 
-def sweep_config(base: config_lib.RunConfig) -> config_lib.RunConfig:
+def sweep_config(base: C.RunConfig) -> C.RunConfig:
     """`base` (the usar10 preset at some scale) as the four-task sweep."""
-    return config_lib.validate(replace(base, env=ENV, sweep_tasks=TASKS, task=TASKS[0]))
+    return C.validate(replace(base, env=ENV, sweep_tasks=TASKS, task=TASKS[0]))
 
 
-def run(base: config_lib.RunConfig, out: Path, episodes: int, log=print,
+def run(base: C.RunConfig, out: Path, episodes: int, log=print,
         methods=METHODS) -> Path:
     """Train (or finish, or skip) each method's sweep, evaluate it, write the figures and
     the table. Returns the table's path."""
-    from artjax.paper import compare
 
     out = Path(out)
     cfg = sweep_config(replace(base, out=str(out)))
@@ -53,7 +53,6 @@ def run(base: config_lib.RunConfig, out: Path, episodes: int, log=print,
 def evaluation(run_dir: Path, episodes: int, log=print) -> dict:
     """The run's `eval.json` (every member on its own task), computed unless a file with
     the same number of episodes that is newer than the run's last checkpoint is there."""
-    from artjax.run import evaluate
 
     path = Path(run_dir) / "eval.json"
     latest = Path(run_dir) / "checkpoints" / "LATEST"
@@ -65,13 +64,12 @@ def evaluation(run_dir: Path, episodes: int, log=print) -> dict:
     return evaluate.evaluate_run(run_dir, episodes)
 
 
-def return_curves(out: Path, methods: list[str]) -> tuple[config_lib.RunConfig, int, dict]:
+def return_curves(out: Path, methods: list[str]) -> tuple[C.RunConfig, int, dict]:
     """`(config, min_steps, {(task, method): Curves})`: each method's return curves per
     task from the first unbiased step, read once for the table and the figure."""
-    from artjax.paper import compare
 
     out = Path(out)
-    cfg = config_lib.load(out / methods[0] / "config.json")
+    cfg = C.load(out / methods[0] / "config.json")
     min_steps = compare.biased_steps(cfg)
     per = {}
     for m in methods:
@@ -100,7 +98,7 @@ def summary(out: Path, methods: list[str], loaded=None) -> dict:
                 per_seed = ev["per_task"][task]["per_seed"]
                 seeds = sorted(per_seed, key=int)
                 for stat, _ in STATS:
-                    entry[stat] = curves._stat(
+                    entry[stat] = curves.seed_stats(
                         np.array([100.0 * per_seed[s][stat] for s in seeds]))
             row[m] = entry
         table["per_task"][task] = row
@@ -125,7 +123,7 @@ def write(out: Path, methods: list[str]) -> Path:
                     for t in table["tasks"] for m in methods)
     if evaluated:
         plot_fig7(out, methods, table)
-    (out / "fig6.json").write_text(json.dumps(curves._json_safe(table), indent=1) + "\n")
+    (out / "fig6.json").write_text(json.dumps(curves.json_safe(table), indent=1) + "\n")
     path = out / "fig6.md"
     path.write_text(markdown(table, methods, evaluated))
     return path
@@ -134,7 +132,6 @@ def write(out: Path, methods: list[str]) -> Path:
 def plot_fig6(out: Path, methods: list[str], table: dict, per: dict) -> Path:
     """One panel per task: each method's return on that task (`per[task, method]`, from
     `return_curves`), mean and 95% band."""
-    from artjax.paper import plots
 
     plt = plots.plt
     tasks = table["tasks"]
@@ -157,13 +154,12 @@ def plot_fig6(out: Path, methods: list[str], table: dict, per: dict) -> Path:
     first.legend(fontsize=8, loc="best", framealpha=0.85)
     fig.suptitle(f"USAR, 10 rubble: teacher rubble reward 1, students below "
                  f"({table['seeds']} seeds)", fontsize=10)
-    return plots._save(fig, out / "fig6.png")
+    return plots.save(fig, out / "fig6.png")
 
 
 def plot_fig7(out: Path, methods: list[str], table: dict) -> Path:
     """Rubble removed and victims found after training: bars per task and method, the
     mean over seeds with its 95% bootstrap interval."""
-    from artjax.paper import plots
 
     plt = plots.plt
     tasks = table["tasks"]
@@ -185,7 +181,7 @@ def plot_fig7(out: Path, methods: list[str], table: dict) -> Path:
     axes[0].legend(fontsize=8, loc="upper right", framealpha=0.85)
     fig.suptitle(f"USAR, 10 rubble: {table.get('episodes', '?')} evaluation episodes per "
                  f"seed, {table['seeds']} seeds", fontsize=10)
-    return plots._save(fig, out / "fig7.png")
+    return plots.save(fig, out / "fig7.png")
 
 
 def markdown(table: dict, methods: list[str], evaluated: bool) -> str:
@@ -203,7 +199,7 @@ def markdown(table: dict, methods: list[str], evaluated: bool) -> str:
     for task in table["tasks"]:
         for m in methods:
             e = table["per_task"][task][m]
-            cells = [task.split("_", 1)[1], m, curves._cell(e["auc"]), curves._cell(e["final"])]
+            cells = [task.split("_", 1)[1], m, curves.cell(e["auc"]), curves.cell(e["final"])]
             if evaluated:
                 cells += [_pct(e[s]) for s, _ in STATS]
             lines.append("| " + " | ".join(cells) + " |")

@@ -19,7 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs
 from artjax.paper import reward_similarity as rs
+from artjax.run import launch
 
 # env -> (source task, target task); the paper's (D, D_norm) where it gives them.
 TASKS = {"navigation": ("source", "target"), "usar": ("source", "target"),
@@ -36,9 +38,8 @@ GAMMA = 0.99
 def model_tables(run_dir: Path, obs: np.ndarray) -> tuple[list, list]:
     """Per seed, M and M + E of an ART run's final state tabulated on `obs` for every
     action: two lists of (num_states, num_actions) arrays."""
-    from artjax.run import runner
 
-    _, trainer, _, state = runner.load_run(run_dir)
+    _, trainer, _, state = launch.open_run(run_dir)
     art = trainer.method
     seeds = jax.tree.leaves(state.params)[0].shape[0]
     actions = jnp.arange(trainer.env.num_actions)
@@ -63,7 +64,6 @@ def model_tables(run_dir: Path, obs: np.ndarray) -> tuple[list, list]:
 
 def measure(env_name: str, runs: Path | None = None, num_envs: int = 64, steps: int = 128,
             seed: int = 0) -> dict:
-    import envs
 
     src, tgt = TASKS[env_name]
     env = envs.make(env_name)

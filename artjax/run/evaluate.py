@@ -15,6 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from artjax.run import launch
+from artjax.run.errors import RunError
+
 
 def evaluate_policy(
     env,
@@ -138,9 +141,7 @@ def evaluate_run(run_dir, episodes: int, seed: int = 12345, task: str | None = N
     import json
     from pathlib import Path
 
-    from artjax.run.runner import RunError, load_run
-
-    cfg, trainer, env, state = load_run(run_dir)
+    cfg, trainer, env, state = launch.open_run(run_dir)
     if cfg.sweep_tasks and task is not None:
         raise RunError(f"--task: {run_dir} is a sweep over {', '.join(cfg.sweep_tasks)}; its "
                        "members are evaluated on their own tasks, so drop --task")

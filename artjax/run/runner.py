@@ -22,7 +22,6 @@ import contextlib
 import json
 import math
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -35,22 +34,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from artjax import config as config_lib
+import envs
+from artjax import config as C
+from artjax.methods import Teacher
 from artjax.run import host_state as host_lib
 from artjax.run import parallel
-from artjax.run import progress as progress_lib
+from artjax.run.checkpoints import Checkpoints
+from artjax.run.errors import RunError
+from artjax.run.progress import current as current_job
 from artjax.train import make_train
-
-
-class RunError(RuntimeError):
-    """A run cannot start or continue; the message says why and what to do."""
 
 
 class NonFiniteLoss(RunError):
     pass
 
 
-def seed_keys(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> jax.Array:
+def seed_keys(cfg: C.RunConfig, layout: tuple[int, int] = (0, 1)) -> jax.Array:
     """One raw PRNG key per member (`cfg.members`) that process `layout = (index, count)`
     trains: seed `cfg.seed + i` for i in range(cfg.seeds), once per task of a sweep (a
     sweep member's key is that of the same seed trained alone, so it ends with that run's
@@ -63,7 +62,7 @@ def seed_keys(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> ja
     return jnp.stack([jax.random.PRNGKey(s) for s in seeds[start:start + size]])
 
 
-def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)):
+def member_params(env, cfg: C.RunConfig, layout: tuple[int, int] = (0, 1)):
     """A sweep's env params stacked per member (padded and sliced as `seed_keys`), or None
     for a run of one task (its params are then shared by the members: `over_members`)."""
     if not cfg.sweep_tasks:
@@ -75,7 +74,7 @@ def member_params(env, cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 
     return jax.tree.map(lambda x: x[start:start + size], padded)
 
 
-def member_loop(cfg: config_lib.RunConfig, env) -> str:
+def member_loop(cfg: C.RunConfig, env) -> str:
     """`cfg.member_loop` with "auto" resolved (see RunConfig): "vmap" or "map"."""
     if cfg.member_loop == "map" and hasattr(env, "host_state"):
         raise RunError(f"member_loop: {cfg.env} steps host emulators in one batched callback "
@@ -119,123 +118,6 @@ def over_members(fn, env_params, sweep_params, devices: int, loop: str = "vmap")
     return MemberProgram(parallel.jit_over_seeds(over, devices, split=(True, False)), shared)
 
 
-class Checkpoints:
-    """Orbax checkpoints of the vmapped train state under `run_dir/checkpoints`."""
-
-    def __init__(self, run_dir: Path, keep: int = 2, sub: str = ""):
-        import orbax.checkpoint as ocp
-
-        self.dir = (Path(run_dir) / "checkpoints" / sub).resolve()
-        self.keep = keep
-        self._ocp = ocp
-        # In a multi-process run each process writes its own checkpoints of its own members
-        # as a plain `.npz` of host arrays (`_save_local`): orbax's multi-host saving writes
-        # host arrays from process 0 alone and expects every process in every save.
-        self._local = jax.process_count() > 1
-        self._ckpt = None if self._local else ocp.StandardCheckpointer()
-
-    def latest(self) -> Path | None:
-        pointer = self.dir / "LATEST"
-        if not pointer.exists():
-            return None
-        path = self.dir / pointer.read_text().strip()
-        return path if path.exists() else None
-
-    @staticmethod
-    def host_path(path: Path) -> Path:
-        """The host-state file of checkpoint `path` (envs with host state only)."""
-        return path.with_name(path.name + ".host.npz")
-
-    def save(self, state, chunk: int, host: dict | None = None) -> Path:
-        """Save `state` (and `host`, the host state captured with it) as chunk `chunk`."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        path = self.dir / f"chunk_{chunk:06d}"
-        if path.exists():
-            shutil.rmtree(path)
-        if self._local:
-            _save_local(path, state)
-        else:
-            self._ckpt.save(path, state)
-            self._ckpt.wait_until_finished()
-        if host is not None:
-            host_lib.save(self.host_path(path), host)
-        tmp = self.dir / "LATEST.tmp"
-        tmp.write_text(path.name)
-        os.replace(tmp, self.dir / "LATEST")
-        old = sorted(p for p in self.dir.glob("chunk_*") if p.is_dir() and p != path)
-        for p in old[: max(0, len(old) - (self.keep - 1))]:
-            shutil.rmtree(p, ignore_errors=True)
-        for f in self.dir.glob("chunk_*.host.npz*"):  # host files whose checkpoint is gone
-            if not (self.dir / f.name.split(".")[0]).is_dir():
-                f.unlink(missing_ok=True)
-        return path
-
-    def restore_host(self, host: host_lib.HostState, state, path: Path | None = None):
-        """`state` (restored from checkpoint `path`, default the latest) with its env
-        states pointed at fresh emulators loaded from the checkpoint's host-state file."""
-        path = path or self.latest()
-        file = self.host_path(path)
-        if not file.exists():
-            raise RunError(
-                f"checkpoint {path} has no host-state file {file.name}: the env keeps its "
-                "emulators on the host and cannot resume without them. Delete the checkpoint "
-                "to fall back to an older one, or start a new run."
-            )
-        try:
-            return host.restore(state, host_lib.load(file))
-        except (host_lib.HostStateError, ValueError, KeyError, OSError) as e:
-            raise RunError(
-                f"host state {file} could not be restored ({type(e).__name__}: "
-                f"{str(e).splitlines()[0][:200]}); it is corrupt or was written by a "
-                "different config. Delete the checkpoint to fall back to an older one, or "
-                "start a new run."
-            ) from None
-
-    def restore(self, abstract_state, path: Path | None = None):
-        path = path or self.latest()
-        if path is None:
-            raise RunError(f"no checkpoint in {self.dir}: nothing to resume; start a new run")
-        try:
-            if (path / LOCAL_FILE).exists():  # written by one process of several
-                return _restore_local(path, abstract_state)
-            return self._ckpt.restore(path, abstract_state)
-        except Exception as e:  # orbax raises several types for missing/corrupt/mismatched
-            raise RunError(
-                f"checkpoint {path} could not be restored ({type(e).__name__}: "
-                f"{str(e).splitlines()[0][:200]}); it is corrupt or was written by a different "
-                "config. Delete it to fall back to an older one, or start a new run."
-            ) from None
-
-
-LOCAL_FILE = "state.npz"
-
-
-def _save_local(path: Path, state) -> None:
-    """`state` as `path/state.npz`, one array per leaf named by its key path (written to a
-    temporary folder, then renamed: a crash never leaves half a checkpoint)."""
-    leaves = jax.tree_util.tree_flatten_with_path(jax.device_get(state))[0]
-    tmp = path.with_name(path.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    with open(tmp / LOCAL_FILE, "wb") as f:
-        np.savez(f, **{jax.tree_util.keystr(k): np.asarray(v) for k, v in leaves})
-    os.replace(tmp, path)
-
-
-def _restore_local(path: Path, abstract_state):
-    """The state of `path/state.npz`, checked leaf by leaf against `abstract_state`."""
-    with np.load(path / LOCAL_FILE) as data:
-        def leaf(key, want):
-            name = jax.tree_util.keystr(key)
-            got = data[name]
-            if got.shape != tuple(want.shape) or got.dtype != want.dtype:
-                raise ValueError(f"{name}: {got.dtype}{list(got.shape)} saved, "
-                                 f"{want.dtype}{list(want.shape)} expected")
-            return got
-
-        return jax.tree_util.tree_map_with_path(leaf, abstract_state)
-
-
 class Progress:
     """One updating line: env steps, steps/s, mean return, ETA."""
 
@@ -257,7 +139,7 @@ class Progress:
         eta_s = f"{eta:.0f}s" if math.isfinite(eta) else "?"
         line = (f"[{pct:5.1f}%] {steps:,}/{self.total:,} steps/seed  {rate:,.0f} steps/s/seed  "
                 f"return {ret_s}  ETA {eta_s}")
-        job = progress_lib.current()
+        job = current_job()
         if job is not None and self.run_dir is not None:
             status = job.update(self.run_dir, steps * self.members, rate * self.members)
             line += f"  {status}" if status else ""
@@ -265,7 +147,7 @@ class Progress:
         print(line, end=end, file=self.stream, flush=True)
 
 
-def _labels(cfg: config_lib.RunConfig, layout: tuple[int, int] = (0, 1)) -> list[dict]:
+def _labels(cfg: C.RunConfig, layout: tuple[int, int] = (0, 1)) -> list[dict]:
     """The identity in the metric rows of each real member that process `layout` trains:
     `{"seed": s}`, in a sweep also `{"task": t}`."""
     start, size = parallel.member_slice(len(cfg.members), cfg.devices, layout)
@@ -374,9 +256,30 @@ def _interrupts_between_chunks(log):
         signal.signal(signal.SIGINT, previous)
 
 
-def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bool = True,
-        local: bool = False):
-    """Train `cfg` (validated first) in its run directory; resume if asked.
+def check_start(cfg: C.RunConfig, resume: bool,
+                layout: tuple[int, int] = (0, 1)) -> None:
+    """Validate `cfg` and raise RunError if its run directory cannot start (it already
+    holds a run) or resume (it holds none); checked before any teacher is trained."""
+    C.validate(cfg)
+    run_dir = Path(cfg.out)
+    if layout[1] > len(cfg.members):
+        raise RunError(f"{layout[1]} processes for {len(cfg.members)} members (seeds x "
+                       "tasks): give every process at least one, or use fewer processes")
+    metrics_path = RunFiles(run_dir, layout).metrics
+    if resume:
+        if not (run_dir / "config.json").exists():
+            raise RunError(f"--resume {run_dir}: no config.json there; is it a run directory?")
+    elif metrics_path.exists() and metrics_path.stat().st_size > 0:
+        raise RunError(
+            f"{run_dir} already holds a run (metrics.jsonl); resume it with --resume {run_dir} "
+            "or choose another --out"
+        )
+
+
+def run(cfg: C.RunConfig, teacher: Teacher | None = None, resume: bool = False,
+        log=print, progress: bool = True, local: bool = False):
+    """Train `cfg` (validated first) in its run directory with `teacher` (resolved by the
+    caller: `artjax.run.launch.train` finds or trains it); resume if asked.
 
     In a multi-process run (`artjax.run.parallel.init_distributed`) every process calls this
     with the same `cfg` and trains its slice of the members (`RunFiles`); the state returned
@@ -384,29 +287,18 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     trained on the way). Returns `(state, run_dir)`. Raises RunError for bad run
     directories and checkpoints.
     """
-    import envs
 
-    config_lib.validate(cfg)
     layout = (0, 1) if local else parallel.processes()
+    check_start(cfg, resume, layout)
     run_dir = Path(cfg.out)
     files = RunFiles(run_dir, layout)
     cfg_path = run_dir / "config.json"
     metrics_path = files.metrics
-    if layout[1] > len(cfg.members):
-        raise RunError(f"{layout[1]} processes for {len(cfg.members)} members (seeds x "
-                       "tasks): give every process at least one, or use fewer processes")
-    if resume:
-        if not cfg_path.exists():
-            raise RunError(f"--resume {run_dir}: no config.json there; is it a run directory?")
-    elif metrics_path.exists() and metrics_path.stat().st_size > 0:
-        raise RunError(
-            f"{run_dir} already holds a run (metrics.jsonl); resume it with --resume {run_dir} "
-            "or choose another --out"
-        )
-    from artjax.run import teachers
-
-    teacher = teachers.resolve(cfg, log=log, train=layout[1] == 1)
-    if teacher is not None and not teachers.teacher_dir_of(cfg):
+    if (teacher is None) != (cfg.method not in C.TEACHER_METHODS):
+        raise RunError(f"method {cfg.method}: " + (
+            "needs a teacher; resolve it first (artjax.run.launch.train does)"
+            if teacher is None else "takes no teacher"))
+    if teacher is not None and not C.teacher_dir_of(cfg):
         # config.json names the teacher used
         field = "ideal_teacher" if cfg.method == "ideal" else "teacher"
         cfg = replace(cfg, **{field: teacher.run_dir})
@@ -414,11 +306,11 @@ def run(cfg: config_lib.RunConfig, resume: bool = False, log=print, progress: bo
     env_params = env.task(cfg.task)
     try:  # the method checks its teacher (e.g. finetune: the same network) before any file
         trainer = make_train(env, cfg, teacher)
-    except config_lib.ConfigError as e:
+    except C.ConfigError as e:
         raise RunError(f"method {cfg.method}: {e}") from None
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume and layout[0] == 0:
-        config_lib.save(cfg, cfg_path)
+        C.save(cfg, cfg_path)
         if layout[1] > 1:
             (run_dir / "processes.json").write_text(json.dumps({"count": layout[1]}) + "\n")
 
@@ -586,25 +478,28 @@ def _truncate_metrics(path: Path, updates: int) -> None:
     os.replace(tmp, path)
 
 
-def load_run(run_dir: str | Path, host_state: bool = False):
-    """`(cfg, trainer, env, state)` of a finished or stopped run (its latest checkpoint).
+def load_run(run_dir: str | Path, load_teacher=None, host_state: bool = False):
+    """`(cfg, trainer, env, state)` of a finished or stopped run (its latest checkpoint);
+    `load_teacher(run_dir) -> Teacher` loads the teacher its config names, for methods
+    that have one (`artjax.run.launch.open_run` passes the store's loader).
 
     For an env with host state (Skiing) the state's env states point at no live emulator
     unless `host_state=True` loads the checkpoint's emulators (not needed for the policy
     alone: evaluation and teachers start their own episodes)."""
-    import envs
 
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
         raise RunError(f"{run_dir}: no config.json; is it a run directory?")
-    cfg = config_lib.validate(config_lib.load(cfg_path))
+    cfg = C.validate(C.load(cfg_path))
     env = envs.make(cfg.env)
     env_params = env.task(cfg.task)
-    from artjax.run import teachers
-
-    teacher = (teachers.load_teacher(teachers.teacher_dir_of(cfg))
-               if cfg.method in teachers.ADVISING else None)
+    teacher = None
+    if cfg.method in C.TEACHER_METHODS:
+        if load_teacher is None:
+            raise RunError(f"{run_dir}: method {cfg.method} has a teacher; open the run with "
+                           "artjax.run.launch.open_run")
+        teacher = load_teacher(C.teacher_dir_of(cfg))
     trainer = make_train(env, cfg, teacher)
     count = RunFiles.process_count(run_dir)
     first_device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])

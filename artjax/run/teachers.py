@@ -19,11 +19,15 @@ from pathlib import Path
 
 import jax
 
-from artjax import config as config_lib
+from artjax import config as C
+from artjax import presets
 from artjax.methods import Teacher
+from artjax.run import runner
+from artjax.run.checkpoints import Checkpoints
+from artjax.run.errors import RunError
+from artjax.run.runner import RunFiles
 
 TEACHER_SEED = 1000  # teachers' seeds, apart from the students' 0, 1, 2, ...
-ADVISING = config_lib.TEACHER_METHODS  # the methods that load a teacher
 
 
 def store_root() -> Path:
@@ -32,12 +36,12 @@ def store_root() -> Path:
 
 def teacher_config(env: str, task: str, steps: int = 0, root: Path | None = None):
     """The config of the store's teacher for (env, task): the env preset, one seed."""
-    cfg = config_lib.preset(env)
+    cfg = presets.preset(env)
     cfg = replace(cfg, task=task, seeds=1, seed=TEACHER_SEED, method="no_advice",
                   total_steps=steps or cfg.total_steps, teacher="")
     digest = teacher_hash(cfg)
     out = (root or store_root()) / f"{env}-{task}-{digest}"
-    return config_lib.validate(replace(cfg, out=str(out)))
+    return C.validate(replace(cfg, out=str(out)))
 
 
 # The fields a teacher's training depends on; the hash ignores the rest (advice, reward
@@ -46,20 +50,18 @@ TRAINING_FIELDS = ("env", "task", "seeds", "seed", "total_steps", "chunk_updates
 
 
 def teacher_hash(cfg) -> str:
-    data = {k: v for k, v in config_lib.to_dict(cfg).items() if k in TRAINING_FIELDS}
+    data = {k: v for k, v in C.to_dict(cfg).items() if k in TRAINING_FIELDS}
     return hashlib.sha1(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def is_complete(run_dir: str | Path) -> bool:
     """A finished run: its latest checkpoint is its last chunk (every process's, for a
     multi-process run, whose metric files are merged)."""
-    from artjax.run.runner import Checkpoints, RunFiles
-
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
         return False
-    cfg = config_lib.load(cfg_path)
+    cfg = C.load(cfg_path)
     count = RunFiles.process_count(run_dir)
     for index in range(count):
         sub = RunFiles(run_dir, (index, count)).checkpoint_sub
@@ -73,8 +75,6 @@ def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None
                    log=print) -> Path:
     """The store's teacher for (env, task), trained first if missing (resumed if a
     previous training stopped part-way)."""
-    from artjax.run import runner
-
     cfg = teacher_config(env, task, steps, root)
     run_dir = Path(cfg.out)
     if is_complete(run_dir):
@@ -88,27 +88,15 @@ def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None
 
 def load_teacher(run_dir: str | Path) -> Teacher:
     """The policy of a finished run (its first seed) as a Teacher."""
-    from artjax.run import runner
-
     run_dir = Path(run_dir)
     if not is_complete(run_dir):
-        raise runner.RunError(
+        raise RunError(
             f"teacher {run_dir} is not a finished run; finish it with "
             f"`artjax train --resume {run_dir}` or train one with `artjax teacher`"
         )
-    cfg, trainer, _, state = runner.load_run(run_dir)
+    cfg, trainer, _, state = runner.load_run(run_dir)  # a teacher has no teacher
     params = jax.tree.map(lambda x: x[0], state.params)
     return Teacher(network=trainer.network, params=params, task=cfg.task, run_dir=str(run_dir))
-
-
-def teacher_dir_of(cfg) -> str:
-    """The teacher directory a run's config names for its method ("" for none)."""
-    return cfg.ideal_teacher if cfg.method == "ideal" else cfg.teacher
-
-
-def teacher_task(cfg) -> str:
-    """The task of the teacher a method advises from: the student's own for `ideal`."""
-    return cfg.task if cfg.method == "ideal" else cfg.teacher_task
 
 
 def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
@@ -116,26 +104,24 @@ def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
     `ideal`: `cfg.ideal_teacher`) if given, else the store's, trained first if missing
     (unless `train` is False: the processes of a multi-process run must not race to train
     one teacher, so it must exist before they start)."""
-    from artjax.run import runner
-
-    if cfg.method not in ADVISING:
+    if cfg.method not in C.TEACHER_METHODS:
         return None
-    task = teacher_task(cfg)
-    given = cfg.ideal_teacher if cfg.method == "ideal" else cfg.teacher
+    task = C.teacher_task(cfg)
+    given = C.teacher_dir_of(cfg)
     if given:
         teacher = load_teacher(given)
         if teacher.task != task:
             flag = "--ideal-teacher" if cfg.method == "ideal" else "--teacher"
             what = ("the ideal teacher must be trained on the student's task" if
                     cfg.method == "ideal" else "the teacher must be trained on teacher_task")
-            raise runner.RunError(
+            raise RunError(
                 f"{flag} {given}: {what} {task!r}; this one was trained on {teacher.task!r}"
             )
         return teacher
     if not train:
         store = teacher_config(cfg.env, task, cfg.teacher_steps)
         if not is_complete(store.out):
-            raise runner.RunError(
+            raise RunError(
                 f"teacher {cfg.env}/{task} is not in the store ({store.out}) and the "
                 "processes of a multi-process run do not train it; train it first with "
                 f"`artjax teacher --env {cfg.env} --task {task}"

@@ -78,7 +78,7 @@ class TorchPPO:
                  minibatch: int = 256, epochs: int = 4, seed: int = 0,
                  hidden: tuple[int, ...] | None = None):
         if hidden is None:
-            from artjax.config import preset
+            from artjax.presets import preset
 
             hidden = preset("usar").ppo.network.hidden
         torch.manual_seed(seed)

@@ -5,12 +5,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from artjax import config as C
+from artjax import presets
 from artjax.run import parallel, runner
 
 
 def tiny_config(out="runs/tiny", **run) -> C.RunConfig:
     """Navigation, 2 seeds, 4 chunks of 2 updates of 8 envs x 16 steps: compiles in seconds."""
-    base = C.preset("navigation")
+    base = presets.preset("navigation")
     ppo = replace(base.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
                   network=C.NetworkConfig(kind="objects", hidden=(16,)))
     cfg = replace(base, seeds=2, total_steps=8 * 16 * 8, chunk_updates=2, out=str(out), ppo=ppo,

@@ -8,12 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from artjax import advising
+from artjax import advising, presets
 from artjax import config as C
 
 
 def test_schedule_gives_the_formula_values_usar():
-    cfg = C.preset("usar").advice  # BI 100k, initial 0, IFTP 1.0, ADR 0.9999985, stop 1.2M
+    cfg = presets.preset("usar").advice  # BI 100k, initial 0, IFTP 1.0, ADR 0.9999985, stop 1.2M
     t = jnp.array([0, 50_000, 99_999, 100_000, 200_000, 1_199_999, 1_200_000, 3_000_000])
     p = np.asarray(advising.advice_prob(cfg, t))
     want = [0.0, 0.0, 0.0, 1.0, 0.9999985**100_000, 0.9999985**1_099_999, 0.0, 0.0]
@@ -22,7 +22,7 @@ def test_schedule_gives_the_formula_values_usar():
 
 
 def test_schedule_linear_decay_and_initial_rate():
-    cfg = replace(C.preset("usar10").advice, initial_rate=0.3, burn_in=10_000)
+    cfg = replace(presets.preset("usar10").advice, initial_rate=0.3, burn_in=10_000)
     t = jnp.array([0, 9_999, 10_000, 410_000, 1_010_000, 999_999, 1_000_000])
     p = np.asarray(advising.advice_prob(cfg, t))
     # before BI the initial rate; then 0.5 - 5e-7 (t - BI), floored at 0; 0 from the cut-off
@@ -105,6 +105,6 @@ def test_batch_coin_is_shared_by_all_envs():
      ("adr", 0.0, "advice.adr"), ("ads", -1.0, "advice.ads"), ("cutoff", -1, "advice.cutoff")],
 )
 def test_bad_advice_config_names_the_field(field, value, needle):
-    cfg = replace(C.preset("navigation"), advice=replace(C.AdviceConfig(), **{field: value}))
+    cfg = replace(presets.preset("navigation"), advice=replace(C.AdviceConfig(), **{field: value}))
     with pytest.raises(C.ConfigError, match=needle):
         C.validate(cfg)

@@ -48,11 +48,11 @@ def test_envs_lists_tasks(capsys):
 
 @pytest.mark.timeout(300)
 def test_plot_redraws_from_metric_files_alone(tmp_path):
-    from artjax.run import runner
+    from artjax.run import launch
     from tests.artjax.helpers import tiny_config
 
-    runner.run(tiny_config(tmp_path / "cmp" / "no_advice"), progress=False)
-    runner.run(tiny_config(tmp_path / "cmp" / "random", method="random"), progress=False)
+    launch.train(tiny_config(tmp_path / "cmp" / "no_advice"), progress=False)
+    launch.train(tiny_config(tmp_path / "cmp" / "random", method="random"), progress=False)
     assert cli.main(["plot", str(tmp_path / "cmp"), "--figure", "fig5"]) == 0
     assert (tmp_path / "cmp" / "fig5.png").read_bytes()[:4] == b"\x89PNG"
     assert cli.main(["plot", str(tmp_path / "cmp" / "no_advice")]) == 0

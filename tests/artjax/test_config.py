@@ -5,18 +5,19 @@ from dataclasses import replace
 import pytest
 
 from artjax import config as C
+from artjax import presets
 
 
 def test_presets_validate_and_match_spec():
     for env in ("navigation", "usar", "usar10"):
-        C.validate(C.preset(env))
-    usar = C.preset("usar").ppo
+        C.validate(presets.preset(env))
+    usar = presets.preset("usar").ppo
     assert usar.batch_size == 8192 and usar.minibatch_size == 256 and usar.num_epochs == 4
     assert usar.lr == 2e-3 and usar.gae_lambda == 0.8 and usar.kl_coeff == 0.5
     assert usar.vf_clip == 10.0 and usar.gamma == 0.99 and usar.entropy_coef == 0.01
-    nav = C.preset("navigation").ppo
+    nav = presets.preset("navigation").ppo
     assert nav.batch_size == 512 and nav.minibatch_size == 256 and nav.num_epochs == 3
-    assert C.preset("usar10").ppo.lr_schedule == ((0, 2e-3), (3_000_000, 1e-4))
+    assert presets.preset("usar10").ppo.lr_schedule == ((0, 2e-3), (3_000_000, 1e-4))
 
 
 @pytest.mark.parametrize(
@@ -33,7 +34,7 @@ def test_presets_validate_and_match_spec():
 )
 def test_bad_run_fields_are_named(change, match):
     with pytest.raises(C.ConfigError, match=match):
-        C.validate(replace(C.preset("navigation"), **change))
+        C.validate(replace(presets.preset("navigation"), **change))
 
 
 @pytest.mark.parametrize(
@@ -52,13 +53,13 @@ def test_bad_run_fields_are_named(change, match):
     ],
 )
 def test_bad_ppo_fields_are_named(change, match):
-    cfg = C.preset("navigation")
+    cfg = presets.preset("navigation")
     with pytest.raises(C.ConfigError, match=match):
         C.validate(replace(cfg, ppo=replace(cfg.ppo, **change)))
 
 
 def test_json_round_trip(tmp_path):
-    cfg = C.preset("usar10")
+    cfg = presets.preset("usar10")
     C.save(cfg, tmp_path / "config.json")
     assert C.load(tmp_path / "config.json") == cfg
 
@@ -75,7 +76,7 @@ def test_load_errors(tmp_path):
 
 
 def test_overrides_parse_strings():
-    cfg = C.override(C.preset("navigation"), {
+    cfg = C.override(presets.preset("navigation"), {
         "ppo.lr": "3e-4", "seeds": "5", "ppo.network.hidden": "[128, 32]",
         "ppo.normalize_advantages": "false",
     })
@@ -101,14 +102,14 @@ def test_overrides_parse_strings():
     ],
 )
 def test_bad_teaching_fields_are_named(section, change, match):
-    base = C.preset("navigation")
+    base = presets.preset("navigation")
     cfg = replace(base, method="art", **{section: replace(getattr(base, section), **change)})
     with pytest.raises(C.ConfigError, match=match):
         C.validate(cfg)
 
 
 def test_teaching_checks():
-    base = replace(C.preset("usar"), method="art")
+    base = replace(presets.preset("usar"), method="art")
     with pytest.raises(C.ConfigError, match="reward_model.buffer_size: 100 is smaller"):
         C.validate(replace(base, reward_model=replace(base.reward_model, buffer_size=100)))
     with pytest.raises(C.ConfigError, match="teacher_task: unknown task 'x'"):
@@ -117,9 +118,9 @@ def test_teaching_checks():
 
 
 def test_every_preset_validates_and_pacman_follows_spec():
-    for env in C.PRESET_ENVS:
-        C.validate(replace(C.preset(env), method="art"))
-    p = C.preset("pacman")
+    for env in presets.PRESET_ENVS:
+        C.validate(replace(presets.preset(env), method="art"))
+    p = presets.preset("pacman")
     assert (p.ppo.batch_size, p.ppo.minibatch_size, p.ppo.num_epochs, p.ppo.gae_lambda) == (
         1000, 100, 10, 0.7)
     assert p.adapt.teacher_ppo.batch_size == 5000 and p.advice.cutoff == 40_000

@@ -8,7 +8,7 @@ import numpy as np
 
 import envs
 from artjax import config as C
-from artjax import ppo
+from artjax import ppo, presets
 from artjax.nn.networks import ActorCritic
 from artjax.train import make_train
 
@@ -56,7 +56,7 @@ def test_kl_coefficient_rule():
 
 def _mlp_learner(env, num_envs, length, seed):
     """A USAR trainer with a small MLP, its initial state and its `policy` / `value_fn`."""
-    cfg = C.preset("usar")
+    cfg = presets.preset("usar")
     cfg = replace(cfg, ppo=replace(cfg.ppo, num_envs=num_envs, rollout_length=length,
                                    network=C.NetworkConfig(kind="mlp", hidden=(16,))))
     trainer = make_train(env, cfg)
@@ -190,7 +190,7 @@ def test_shuffled_indices_are_permutations_with_uniform_positions():
 def _small_batch(env, n, steps, seed):
     """A flattened PPO batch of a small MLP learner, its trainer's network and params."""
     state, policy, value_fn = _mlp_learner(env, n, steps, seed)
-    cfg = C.preset("usar").ppo
+    cfg = presets.preset("usar").ppo
     traj = jax.jit(lambda s: ppo.rollout(
         env, env.default_params, policy, value_fn, s.env_state, s.obs, s.mask, s.key,
         steps))(state)[1]
@@ -222,10 +222,11 @@ def test_a_minibatch_gradient_in_parts_equals_the_whole():
 
 
 def test_microbatch_size_resolution():
-    cnn = replace(C.preset("usar").ppo, network=C.NetworkConfig(kind="authors_cnn", hidden=()))
+    cnn = replace(presets.preset("usar").ppo,
+                  network=C.NetworkConfig(kind="authors_cnn", hidden=()))
     assert ppo.microbatch_size(cnn, "cpu") == ppo.AUTO_MICROBATCH == 64
     assert ppo.microbatch_size(cnn, "gpu") == cnn.minibatch_size
-    assert ppo.microbatch_size(C.preset("usar").ppo, "cpu") == 256  # the `objects` MLP
+    assert ppo.microbatch_size(presets.preset("usar").ppo, "cpu") == 256  # the `objects` MLP
     assert ppo.microbatch_size(replace(cnn, microbatch_size=32), "gpu") == 32
     odd = replace(cnn, minibatch_size=100)  # 64 does not divide it: the whole minibatch
     assert ppo.microbatch_size(odd, "cpu") == 100
@@ -235,7 +236,7 @@ def test_an_update_with_microbatches_matches_the_whole_minibatch():
     # Two whole trainers, microbatch_size 16 vs the whole 64-sample minibatch: the same
     # rollout and, after one update, parameters equal up to float32 rounding.
     env = envs.make("usar")
-    cfg = C.preset("usar")
+    cfg = presets.preset("usar")
     small = replace(cfg.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
                     network=C.NetworkConfig(kind="mlp", hidden=(16,)))
     out = []

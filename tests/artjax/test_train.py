@@ -12,6 +12,7 @@ import pytest
 
 import envs
 from artjax import config as C
+from artjax import presets
 from artjax.train import METRIC_NAMES, make_train
 from tests.artjax.helpers import child_env, tiny_config
 
@@ -74,7 +75,7 @@ def test_vmap_over_task_params_is_a_reward_sweep():
 def navigation_run():
     """PPO with the navigation preset, 2 seeds x 150k steps (about a minute on 2 cores)."""
     env = envs.make("navigation")
-    cfg = replace(C.preset("navigation"), seeds=2, total_steps=150_000, chunk_updates=10)
+    cfg = replace(presets.preset("navigation"), seeds=2, total_steps=150_000, chunk_updates=10)
     train = make_train(env, C.validate(cfg))
     _, metrics = jax.jit(jax.vmap(train))(jnp.stack([jax.random.PRNGKey(s) for s in (0, 1)]))
     return np.nanmean(np.asarray(metrics["return_mean"])[:, -20:], axis=1)

@@ -12,7 +12,7 @@ import pytest
 import envs
 from artjax import advising, methods, ppo, reward_model
 from artjax import config as C
-from artjax.run import runner
+from artjax.run import launch
 from artjax.train import make_train
 from tests.artjax.helpers import tiny_config
 
@@ -264,7 +264,7 @@ def test_art_joint_fits_one_model_on_both_datasets():
 def source_teacher(tmp_path_factory):
     root = tmp_path_factory.mktemp("teachers")
     cfg = tiny_config(root / "source", task="source", seeds=1)
-    runner.run(cfg, progress=False)
+    launch.train(cfg, progress=False)
     return root / "source"
 
 
@@ -282,7 +282,7 @@ def test_each_baseline_runs_end_to_end(method, source_teacher, tmp_path):
                                 teacher_ppo=small),
         )
     cfg = tiny_config(tmp_path / method, method=method, teacher=str(source_teacher), **extra)
-    runner.run(cfg, progress=False)
+    launch.train(cfg, progress=False)
     rows = [json.loads(line) for line in open(tmp_path / method / "metrics.jsonl")]
     assert len(rows) == 2 * 8
     assert all(np.isfinite(r["total_loss"]) for r in rows)

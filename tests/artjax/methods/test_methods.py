@@ -10,9 +10,9 @@ import pytest
 
 import envs
 from artjax import config as C
-from artjax import methods, ppo
+from artjax import methods, ppo, presets
 from artjax.paper import compare
-from artjax.run import runner, teachers
+from artjax.run import launch, runner, teachers
 from artjax.train import UpdateFlags, make_train
 from tests.artjax.helpers import tiny_config
 
@@ -41,14 +41,14 @@ def teacher_dirs(tmp_path_factory):
     dirs = {}
     for task in ("source", "target"):
         cfg = tiny_config(root / task, task=task, seeds=1)
-        runner.run(cfg, progress=False)
+        launch.train(cfg, progress=False)
         dirs[task] = root / task
     return dirs
 
 
 def test_adaptation_schedule_matches_the_authors_trigger():
     env = envs.make("usar")
-    cfg = replace(C.preset("usar"), method="art", total_steps=400_000, chunk_updates=5)
+    cfg = replace(presets.preset("usar"), method="art", total_steps=400_000, chunk_updates=5)
     trainer = make_train(env, cfg, _fake_teacher(env, cfg))
     # ILTF 5000 < batch 8192: every update in (100k, 130k) adapts: 106k, 115k, 123k (SPEC.md).
     assert [u * 8192 for u in trainer.adaptation_updates()] == [106_496, 114_688, 122_880]
@@ -58,14 +58,14 @@ def test_adaptation_schedule_matches_the_authors_trigger():
     )
     assert trainer.chunk_plan(3) == ((UpdateFlags(advise=True), 5),)  # D_S no longer kept
     nav = make_train(envs.make("navigation"),
-                     replace(C.preset("navigation"), method="art"),
-                     _fake_teacher(envs.make("navigation"), C.preset("navigation")))
+                     replace(presets.preset("navigation"), method="art"),
+                     _fake_teacher(envs.make("navigation"), presets.preset("navigation")))
     assert [u * 512 for u in nav.adaptation_updates()] == [40_960]  # once, as the authors
 
 
 def test_advice_stops_at_the_cutoff_and_no_teacher_runs_after_it():
     env = envs.make("usar")
-    cfg = replace(C.preset("usar"), method="non_adaptive", total_steps=1_400_000)
+    cfg = replace(presets.preset("usar"), method="non_adaptive", total_steps=1_400_000)
     trainer = make_train(env, cfg, _fake_teacher(env, cfg))
     last_advising = max(u for u in range(1, trainer.total_updates + 1) if trainer.flags(u).advise)
     assert (last_advising - 1) * 8192 < 1_200_000 <= last_advising * 8192
@@ -85,7 +85,7 @@ def test_each_method_runs_end_to_end(method, teacher_dirs, tmp_path):
         teacher_dirs["target" if method == "ideal" else "source"])
     field = "ideal_teacher" if method == "ideal" else "teacher"
     cfg = tiny_config(tmp_path / method, method=method, **{field: teacher})
-    runner.run(cfg, progress=False)
+    launch.train(cfg, progress=False)
     rows = _rows(tmp_path / method)
     assert len(rows) == 2 * 8
     if method in ("non_adaptive", "ideal"):
@@ -100,14 +100,14 @@ def test_ideal_rejects_a_source_teacher(teacher_dirs, tmp_path):
     cfg = tiny_config(tmp_path / "bad", method="ideal",
                       ideal_teacher=str(teacher_dirs["source"]))
     with pytest.raises(runner.RunError, match="ideal teacher must be trained"):
-        runner.run(cfg, progress=False)
+        launch.train(cfg, progress=False)
     assert not (tmp_path / "bad" / "metrics.jsonl").exists()
 
 
 def test_iftp_one_without_decay_advises_every_step(teacher_dirs, tmp_path):
     cfg = tiny_config(tmp_path / "all", method="non_adaptive", teacher=str(teacher_dirs["source"]),
                       advice=C.AdviceConfig(iftp=1.0, adr=1.0, cutoff=10**9))
-    runner.run(cfg, progress=False)
+    launch.train(cfg, progress=False)
     rows = _rows(tmp_path / "all")
     assert all(r["advised_fraction"] == 1.0 and r["advice_prob"] == 1.0 for r in rows)
 
@@ -212,7 +212,7 @@ def test_with_exact_error_model_the_teacher_sees_the_target_reward(teacher_dirs)
 
 def test_binarized_targets_are_event_indicators():
     env = envs.make("navigation")
-    cfg = replace(C.preset("navigation"), method="art")
+    cfg = replace(presets.preset("navigation"), method="art")
     teacher = _fake_teacher(env, cfg)
     r = jnp.array([0.0, 0.3, -1.0, 1.2])
     plain = methods.ART(env, cfg, teacher, env.task("source"))
@@ -232,7 +232,7 @@ def test_the_random_baseline_is_the_no_advice_run_trained_once(tmp_path):
     compare.run_methods(base, ["random"], out, log=logs.append)
     assert (out / "random").is_symlink() and teachers.is_complete(out / "no_advice")
     alone = tiny_config(tmp_path / "random_alone", method="random")
-    runner.run(alone, progress=False)
+    launch.train(alone, progress=False)
     assert _rows(out / "random") == [
         {**r, "method": "no_advice"} if "method" in r else r
         for r in _rows(tmp_path / "random_alone")]

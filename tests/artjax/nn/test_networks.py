@@ -78,7 +78,7 @@ def test_conv2x2_equals_flax_conv():
     """The im2col convolution gives nn.Conv's result with nn.Conv's parameters."""
     import flax.linen as nn
 
-    from artjax.nn.networks import Conv2x2
+    from artjax.nn.cpu_kernels import Conv2x2
 
     x = jax.random.normal(jax.random.PRNGKey(0), (3, 17, 17, 5))
     conv = nn.Conv(8, (2, 2), padding="VALID")
@@ -99,7 +99,7 @@ def test_conv2x2_gradients_equal_flax_conv_gradients():
     input, kernel and bias: a random cotangent, a non-square input, jitted and vmapped."""
     import flax.linen as nn
 
-    from artjax.nn.networks import Conv2x2
+    from artjax.nn.cpu_kernels import Conv2x2
 
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(3), 3)
     x = jax.random.normal(k1, (2, 3, 9, 7, 5))
@@ -145,7 +145,7 @@ def test_conv_relu_pool_equals_flax_conv_relu_max_pool():
     (the gradient then goes to one entry, the first, as nn.max_pool's does)."""
     import flax.linen as nn
 
-    from artjax.nn.networks import Conv2x2ReLUPool
+    from artjax.nn.cpu_kernels import Conv2x2ReLUPool
 
     ref = _flax_conv_relu_pool(8)
     ours = Conv2x2ReLUPool(8)
@@ -172,7 +172,7 @@ def test_conv_relu_pool_equals_flax_conv_relu_max_pool():
 
 
 def test_pooled_product_gives_the_gradient_to_the_first_maximum():
-    from artjax.nn.networks import pooled_product
+    from artjax.nn.cpu_kernels import pooled_product
 
     # 3 pool offsets of one row each; offset k's output is row k of x (patch = e_k)
     x = jnp.array([[1.0, 3.0, 2.0], [1.0, 3.0, 5.0], [0.0, 3.0, 5.0]])
@@ -187,7 +187,8 @@ def test_conv_algorithms_give_the_same_network():
     Winograd and auto agree (float32 rounding) on the values and gradients of both towers
     with the same parameters; auto uses Winograd on the 8x8x32 and 7x7x64 layers (one
     F(7x7) and one F(6x6) tile), not on the first (3 channels, pooled)."""
-    from artjax.nn.networks import ActorCritic, conv_algorithm
+    from artjax.nn.conv import conv_algorithm
+    from artjax.nn.networks import ActorCritic
 
     obs = jax.random.randint(jax.random.PRNGKey(1), (4, 17, 17, 3), 0, 11).astype(jnp.uint8)
     for hidden in ((), (16,)):  # Winograd's blocks read by the output layer, or a hidden one
@@ -228,7 +229,7 @@ def test_block_dense_is_dense_on_the_flattened_blocks():
     same gradients (kernel, bias and input), alone and under vmap."""
     import flax.linen as nn
 
-    from artjax.nn.networks import BlockDense
+    from artjax.nn.cpu_kernels import BlockDense
 
     m, th, tw, o = 3, 2, 2, 5
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(8), 3)
@@ -269,7 +270,7 @@ def test_pooled_product_gradients_under_vmap():
     """The first layer's pooled product takes its gradients by hand (`pooled_product`):
     the same as autodiff of the max of plain products (no ties in random data), alone and
     under vmap (how runs call it)."""
-    from artjax.nn.networks import pooled_product
+    from artjax.nn.cpu_kernels import pooled_product
 
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(9), 3)
     p = jax.random.normal(k1, (3, 4, 40, 12))  # (seeds, offsets, rows, K)

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from artjax import cli
-from artjax.paper import table_d
+from artjax.paper import reproduce, scales, table_d
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -23,11 +23,12 @@ class Args:
 def test_tiny_reproduce_writes_its_parts_and_skips_them_on_a_rerun(tmp_path, monkeypatch,
                                                                    capsys):
     monkeypatch.setenv("ARTJAX_TEACHERS", str(tmp_path / "teachers"))
-    monkeypatch.setitem(cli.SCALES, "tiny", {
-        "episodes": 8, "seeds": 2, "navigation_steps": 8192, "usar_steps": 8192,
-        "pacman_steps": 8192})
-    monkeypatch.setitem(cli.COMPARE_PARTS, "fig12", (
-        ("navigation", ("non_adaptive", "no_advice"), "fig12", "fig12_advice", "fig12"),))
+    monkeypatch.setitem(scales.SCALES, "tiny", scales.Scale(
+        episodes=8, seeds=2, envs={e: scales.EnvBudget(8192)
+                                   for e in ("navigation", "usar", "pacman")}))
+    monkeypatch.setitem(reproduce.COMPARE_PARTS, "fig12", (
+        reproduce.Comparison("navigation", ("non_adaptive", "no_advice"), "fig12",
+                             "fig12_advice", "fig12"),))
     monkeypatch.setattr(table_d, "ENVS", ("navigation",))
     monkeypatch.setattr(table_d, "measure", _small(table_d.measure))
     out = tmp_path / "results"

@@ -98,11 +98,11 @@ def test_epic_tabular_matches_its_definition():
 def test_table_d_reads_an_art_runs_models(tmp_path):
     from artjax import config as C
     from artjax.paper import table_d
-    from artjax.run import runner
+    from artjax.run import launch
     from tests.artjax.helpers import tiny_config
 
     teacher = tiny_config(tmp_path / "teacher", task="source", seeds=1)
-    runner.run(teacher, progress=False)
+    launch.train(teacher, progress=False)
     small = tiny_config().ppo
     art = tiny_config(
         tmp_path / "navigation" / "art", method="art", teacher=str(tmp_path / "teacher"),
@@ -110,7 +110,7 @@ def test_table_d_reads_an_art_runs_models(tmp_path):
                                          minibatch_size=64, hidden=(16,)),
         adapt=C.AdaptConfig(start=200, window=100, every=100, iterations=2, teacher_ppo=small),
     )
-    runner.run(art, progress=False)
+    launch.train(art, progress=False)
     path = table_d.run(tmp_path, env_names=("navigation",), log=lambda s: None, num_envs=8,
                        steps=16)
     text = path.read_text()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from artjax import config as C
-from artjax.run import parallel, runner
+from artjax.run import launch, parallel
 from tests.artjax.helpers import child_env, tiny_config
 
 pytestmark = pytest.mark.timeout(600)
@@ -52,7 +52,7 @@ def test_two_processes_give_the_single_process_run(tmp_path):
     assert (multi / "checkpoints" / "process-1" / "LATEST").exists()
 
     single = replace(cfg, out=str(tmp_path / "single"))
-    state, _ = runner.run(single, progress=False)
+    state, _ = launch.train(single, progress=False)
     merged, alone = rows(multi / "metrics.jsonl"), rows(tmp_path / "single" / "metrics.jsonl")
     assert [(r["seed"], r["update"]) for r in merged] == [(r["seed"], r["update"]) for r in alone]
     for a, b in zip(merged, alone, strict=True):
@@ -64,7 +64,7 @@ def test_two_processes_give_the_single_process_run(tmp_path):
     from artjax.run import teachers
 
     assert teachers.is_complete(multi)
-    _, _, _, restored = runner.load_run(multi)
+    _, _, _, restored = launch.open_run(multi)
     for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params),
                     strict=True):
         np.testing.assert_array_equal(np.asarray(x)[:3], np.asarray(y)[:3])

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from artjax.run import parallel
+from artjax.run import launch, parallel
 from tests.artjax.helpers import child_env
 
 pytestmark = pytest.mark.timeout(600)
@@ -114,10 +114,10 @@ def test_train_on_two_devices_writes_the_single_device_metrics(tmp_path):
     # run saved over two, onto its one device, and plays it.
     import jax
 
-    from artjax.run import evaluate, runner
+    from artjax.run import evaluate
 
     assert jax.device_count() == 1
-    _, _, _, state = runner.load_run(tmp_path / "d2")
+    _, _, _, state = launch.open_run(tmp_path / "d2")
     leaf = jax.tree.leaves(state.params)[0]
     assert leaf.shape[0] == 4 and len(leaf.sharding.device_set) == 1  # 3 seeds + padding
     result = evaluate.evaluate_run(tmp_path / "d2", episodes=4)
@@ -129,17 +129,18 @@ import json, sys
 from dataclasses import replace
 import jax, numpy as np
 from artjax import config as C
-from artjax.run import runner
+from artjax import presets
+from artjax.run import launch
 
 # Pacman's preset (100 gradient steps per update): float rounding that differs in the last
 # bit grows within a few updates, so only a bit-exact member loop passes this.
-base = C.preset("pacman")
+base = presets.preset("pacman")
 out = {}
 for name, seeds, seed, devices in (("one", 3, 0, 1), ("two", 3, 0, 2), ("alone", 1, 2, 1)):
     cfg = C.validate(replace(base, seeds=seeds, seed=seed, total_steps=1000 * 6,
                              chunk_updates=3, devices=devices, member_loop="map",
                              out=f"{sys.argv[1]}/{name}"))
-    state, _ = runner.run(cfg, progress=False)
+    state, _ = launch.train(cfg, progress=False)
     leaf = np.asarray(jax.tree.leaves(state.params)[0])
     out[name] = leaf[:seeds].reshape(seeds, -1)[:, :64].tolist()
 print(json.dumps(out))

@@ -3,7 +3,7 @@ own measured speed."""
 
 import pytest
 
-from artjax.run import progress
+from artjax.run import launch, progress
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -28,7 +28,6 @@ def test_eta_uses_each_envs_speed_and_counts_shared_runs_once(tmp_path):
 def test_a_run_of_uneven_total_steps_counts_as_done_at_its_end(tmp_path, capsys):
     """A run's steps are its updates rounded to whole chunks (1,100 steps at batch 128 in
     chunks of 2: 1,024), and the job plans with those, so a finished run counts as done."""
-    from artjax.run import runner
     from tests.artjax.helpers import tiny_config
 
     cfg = tiny_config(tmp_path / "run", total_steps=1_100)
@@ -38,7 +37,7 @@ def test_a_run_of_uneven_total_steps_counts_as_done_at_its_end(tmp_path, capsys)
             cfg.seeds * cfg.run_steps, finished=False)
     progress.start(job)
     try:
-        runner.run(cfg, progress=True)
+        launch.train(cfg, progress=True)
     finally:
         progress.start(None)
     last = capsys.readouterr().err.strip().splitlines()[-1]
@@ -46,14 +45,14 @@ def test_a_run_of_uneven_total_steps_counts_as_done_at_its_end(tmp_path, capsys)
 
 
 def test_reproduce_plans_each_run_at_the_steps_it_takes(tmp_path):
-    from artjax import cli
+    from artjax.paper import reproduce, scales
 
-    scale = cli.SCALES["cpu"]
-    job = cli._plan(["fig11", "fig3"], scale, tmp_path)
+    scale = scales.SCALES["cpu"]
+    job = reproduce.plan(["fig11", "fig3"], scale, tmp_path)
     uneven = 0
     for run in job.runs.values():
         env = run.label.split()[1].split("/")[0]
-        base = cli._scaled_base(env, scale, tmp_path / env)
+        base = scales.base_config(scale, env, tmp_path / env)
         assert run.member_steps == base.seeds * base.run_steps
         uneven += base.run_steps != base.total_steps
     assert uneven  # the case that the plan used to get wrong

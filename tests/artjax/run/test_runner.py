@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from artjax.run import runner
+from artjax.run import launch, runner
 from tests.artjax.helpers import crash_after, tiny_config
 
 
@@ -22,7 +22,7 @@ def _strip(rows):
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("full") / "run"
-    state, _ = runner.run(tiny_config(out), progress=False)
+    state, _ = launch.train(tiny_config(out), progress=False)
     return state, out
 
 
@@ -43,11 +43,11 @@ def test_crash_then_resume_equals_uninterrupted(tmp_path, monkeypatch, uninterru
     # A hard crash after chunk 3: the last checkpoint is chunk 2, metrics hold chunk 3 too.
     crash_after(monkeypatch, 3, RuntimeError("killed"))
     with pytest.raises(RuntimeError, match="killed"):
-        runner.run(cfg)
+        launch.train(cfg)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"
     assert len(_rows(out)) == 2 * 6
     monkeypatch.undo()
-    state, _ = runner.run(cfg, resume=True, progress=False)
+    state, _ = launch.train(cfg, resume=True, progress=False)
     chex.assert_trees_all_equal(state.params, full_state.params)
     assert _strip(_rows(out)) == _strip(_rows(full_dir))
 
@@ -58,10 +58,10 @@ def test_ctrl_c_saves_and_resumes(tmp_path, monkeypatch, uninterrupted):
     cfg = tiny_config(out, checkpoint_every=10)
     crash_after(monkeypatch, 1, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
-        runner.run(cfg, log=lambda *a: None)
+        launch.train(cfg, log=lambda *a: None)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"
     monkeypatch.undo()
-    state, _ = runner.run(cfg, resume=True, progress=False)
+    state, _ = launch.train(cfg, resume=True, progress=False)
     chex.assert_trees_all_equal(state.params, full_state.params)
     assert _strip(_rows(out)) == _strip(_rows(full_dir))
 
@@ -69,33 +69,33 @@ def test_ctrl_c_saves_and_resumes(tmp_path, monkeypatch, uninterrupted):
 def test_existing_run_needs_resume(uninterrupted):
     _, out = uninterrupted
     with pytest.raises(runner.RunError, match="--resume"):
-        runner.run(tiny_config(out), progress=False)
+        launch.train(tiny_config(out), progress=False)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     out = tmp_path / "run"
-    runner.run(tiny_config(out, total_steps=128 * 2), progress=False)
+    launch.train(tiny_config(out, total_steps=128 * 2), progress=False)
     latest = out / "checkpoints" / (out / "checkpoints" / "LATEST").read_text()
     for f in latest.rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
     with pytest.raises(runner.RunError, match="corrupt or was written by a different config"):
-        runner.run(tiny_config(out, total_steps=128 * 4), resume=True, progress=False)
+        launch.train(tiny_config(out, total_steps=128 * 4), resume=True, progress=False)
 
 
 def test_mismatched_checkpoint_is_a_clear_error(tmp_path):
     out = tmp_path / "run"
-    runner.run(tiny_config(out, total_steps=128 * 2), progress=False)
+    launch.train(tiny_config(out, total_steps=128 * 2), progress=False)
     cfg = json.loads((out / "config.json").read_text())
     cfg["ppo"]["network"]["hidden"] = [32, 32]
     (out / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(runner.RunError, match="could not be restored"):
-        runner.load_run(out)
+        launch.open_run(out)
 
 
 def test_resume_without_a_run(tmp_path):
     with pytest.raises(runner.RunError, match="no config.json"):
-        runner.run(tiny_config(tmp_path / "none"), resume=True)
+        launch.train(tiny_config(tmp_path / "none"), resume=True)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -113,7 +113,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
 
     monkeypatch.setattr(runner.jax, "device_get", poisoned)
     with pytest.raises(runner.NonFiniteLoss, match=r"seed 1, update 6"):
-        runner.run(tiny_config(out), progress=False)
+        launch.train(tiny_config(out), progress=False)
     monkeypatch.undo()
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"
     assert len(_rows(out)) == 2 * 4
@@ -122,14 +122,14 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
 def test_resumed_run_keeps_going_with_jax(tmp_path):
     # load_run gives back the stacked state of every seed.
     out = tmp_path / "run"
-    runner.run(tiny_config(out, total_steps=128 * 2), progress=False)
-    cfg, trainer, env, state = runner.load_run(out)
+    launch.train(tiny_config(out, total_steps=128 * 2), progress=False)
+    cfg, trainer, env, state = launch.open_run(out)
     assert jax.tree.leaves(state.params)[0].shape[0] == 2
 
 
 def test_checkpoints_wait_for_their_minimum_interval_but_the_last_chunk_always_saves(tmp_path):
     out = tmp_path / "run"
-    runner.run(tiny_config(out, checkpoint_min_interval_s=3600.0), progress=False)
+    launch.train(tiny_config(out, checkpoint_min_interval_s=3600.0), progress=False)
     kept = sorted(p.name for p in (out / "checkpoints").glob("chunk_*"))
     assert kept == ["chunk_000004"]  # none of chunks 1-3 (within the hour), the last one
 
@@ -149,7 +149,7 @@ def test_a_non_finite_loss_keeps_the_last_good_state_however_long_ago_it_was_sav
 
     monkeypatch.setattr(runner, "_check_finite", third_chunk_diverges)
     with pytest.raises(runner.RunError, match="simulated"):
-        runner.run(cfg, progress=False)
+        launch.train(cfg, progress=False)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000002"
 
 
@@ -174,13 +174,13 @@ def test_ctrl_c_stops_after_the_chunk_and_is_ignored_where_sigint_is(tmp_path, m
     monkeypatch.setattr(runner.Progress, "show", show)
     out = tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):
-        runner.run(tiny_config(out, checkpoint_every=10), log=lambda *a: None)
+        launch.train(tiny_config(out, checkpoint_every=10), log=lambda *a: None)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"
 
     calls["n"] = 0
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        state, _ = runner.run(tiny_config(tmp_path / "bg"), log=lambda *a: None)
+        state, _ = launch.train(tiny_config(tmp_path / "bg"), log=lambda *a: None)
     finally:
         signal.signal(signal.SIGINT, previous)
     chex.assert_trees_all_equal(state.params, full_state.params)

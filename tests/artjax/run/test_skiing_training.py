@@ -14,7 +14,8 @@ pytest.importorskip("ale_py")
 
 import envs  # noqa: E402
 from artjax import config as C  # noqa: E402
-from artjax.run import evaluate, host_state, runner  # noqa: E402
+from artjax import presets
+from artjax.run import evaluate, host_state, launch, runner  # noqa: E402
 from artjax.train import make_train  # noqa: E402
 from envs import skiing as sk  # noqa: E402
 from tests.artjax.helpers import crash_after  # noqa: E402
@@ -24,7 +25,7 @@ pytestmark = pytest.mark.timeout(120)
 
 def tiny_skiing(out, **run) -> C.RunConfig:
     """1 seed, 4 chunks of 1 update of 2 envs x 32 steps, a 16-unit MLP."""
-    base = C.preset("skiing")
+    base = presets.preset("skiing")
     ppo = replace(base.ppo, num_envs=2, rollout_length=32, minibatch_size=32, num_epochs=1,
                   network=C.NetworkConfig(kind="mlp", hidden=(16,)))
     cfg = replace(base, method="no_advice", task="target", seeds=1, total_steps=2 * 32 * 4,
@@ -37,8 +38,8 @@ def _rows(run_dir):
 
 
 def test_preset_follows_the_spec():
-    cfg = C.validate(C.preset("skiing"))
-    assert "skiing" in C.PRESET_ENVS
+    cfg = C.validate(presets.preset("skiing"))
+    assert "skiing" in presets.PRESET_ENVS
     p = cfg.ppo
     assert (p.lr, p.gae_lambda, p.network.kind) == (1e-3, 1.0, "mlp")
     assert abs(p.batch_size - 4196) < 10 and p.batch_size % p.minibatch_size == 0
@@ -94,7 +95,7 @@ def test_host_state_finds_every_env_state_and_restores_it_exactly():
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("ski") / "run"
-    state, _ = runner.run(tiny_skiing(out), progress=False)
+    state, _ = launch.train(tiny_skiing(out), progress=False)
     return state, out
 
 
@@ -107,13 +108,13 @@ def test_crash_then_resume_equals_uninterrupted(tmp_path, monkeypatch, uninterru
     # end, so only the saved emulators can give back chunks 3 and 4 as they were.
     crash_after(monkeypatch, 3, RuntimeError("killed"))
     with pytest.raises(RuntimeError, match="killed"):
-        runner.run(cfg)
+        launch.train(cfg)
     ckpts = out / "checkpoints"
     assert (ckpts / "LATEST").read_text() == "chunk_000002"
     assert (ckpts / "chunk_000002.host.npz").exists()
     monkeypatch.undo()
     logs = []
-    state, _ = runner.run(cfg, resume=True, progress=False, log=logs.append)
+    state, _ = launch.train(cfg, resume=True, progress=False, log=logs.append)
     assert "emulators restored" in logs[-1]
     chex.assert_trees_all_equal(state.params, full_state.params)
     chex.assert_trees_all_equal(state.env_state.ram, full_state.env_state.ram)
@@ -125,7 +126,7 @@ def test_crash_then_resume_equals_uninterrupted(tmp_path, monkeypatch, uninterru
     # A checkpoint without its emulators cannot resume, and says so.
     (ckpts / "chunk_000004.host.npz").unlink()
     with pytest.raises(runner.RunError, match="no host-state file"):
-        runner.run(cfg, resume=True, progress=False)
+        launch.train(cfg, resume=True, progress=False)
 
 
 def test_evaluate_reports_skiing_statistics(uninterrupted, tmp_path):
@@ -205,10 +206,10 @@ def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch,
     monkeypatch.setattr(ale_pool.AlePool, "_collect", collect_then_ctrl_c)
     logs = []
     with pytest.raises(KeyboardInterrupt):
-        runner.run(cfg, progress=False, log=logs.append)
+        launch.train(cfg, progress=False, log=logs.append)
     assert any("stopping when this chunk ends" in line for line in logs)
     assert (out / "checkpoints" / "LATEST").read_text() == "chunk_000001"
     monkeypatch.undo()
-    state, _ = runner.run(cfg, resume=True, progress=False)
+    state, _ = launch.train(cfg, resume=True, progress=False)
     chex.assert_trees_all_equal(state.params, full_state.params)
     assert _rows(out) == _rows(full_dir)

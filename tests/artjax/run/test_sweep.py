@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from artjax import config as C
+from artjax import presets
 from artjax.paper import curves, rubble_sweep
-from artjax.run import evaluate, runner
+from artjax.run import evaluate, launch, runner
 
 pytestmark = pytest.mark.timeout(600)
 TASKS = ("rubble_0.5", "rubble_0.0625")
@@ -22,7 +23,7 @@ EXACT = ("env_steps", "return_mean", "episode_length_mean", "episodes", "lr", "e
 
 
 def tiny(out, **kw) -> C.RunConfig:
-    base = C.preset("usar10")
+    base = presets.preset("usar10")
     ppo = replace(base.ppo, num_envs=8, rollout_length=16, minibatch_size=64, num_epochs=2,
                   network=replace(base.ppo.network, hidden=(16,)))
     cfg = replace(base, method="no_advice", seeds=2, total_steps=8 * 16 * 4, chunk_updates=2,
@@ -37,13 +38,13 @@ def rows(run_dir):
 def test_sweep_members_equal_their_single_task_runs(tmp_path):
     sweep = tiny(tmp_path / "no_advice", sweep_tasks=TASKS)
     assert sweep.members == [(t, s) for t in TASKS for s in (0, 1)]
-    state, _ = runner.run(sweep, progress=False)
+    state, _ = launch.train(sweep, progress=False)
     swept = rows(tmp_path / "no_advice")
     assert {r["task"] for r in swept} == set(TASKS) and len(swept) == 4 * 4
     weights = np.asarray(runner.member_params(envs_make("usar10"), sweep).reward_weights)
     assert weights[:, 0].tolist() == [0.5, 0.5, 0.0625, 0.0625]
     for i, task in enumerate(TASKS):
-        alone, _ = runner.run(tiny(tmp_path / task, task=task), progress=False)
+        alone, _ = launch.train(tiny(tmp_path / task, task=task), progress=False)
         mine = [r for r in swept if r["task"] == task]
         theirs = rows(tmp_path / task)
         assert [(r["seed"], r["update"]) for r in mine] == [
@@ -99,13 +100,13 @@ def test_sweep_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
     from tests.artjax.helpers import crash_after
 
     cfg = tiny(tmp_path / "full", sweep_tasks=TASKS, seeds=1)
-    full, _ = runner.run(cfg, progress=False)
+    full, _ = launch.train(cfg, progress=False)
     stopped = replace(cfg, out=str(tmp_path / "stopped"))
     crash_after(monkeypatch, 1, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
-        runner.run(stopped, progress=True)
+        launch.train(stopped, progress=True)
     monkeypatch.undo()
-    resumed, _ = runner.run(stopped, resume=True, progress=False)
+    resumed, _ = launch.train(stopped, resume=True, progress=False)
     for x, y in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert rows(tmp_path / "full") == rows(tmp_path / "stopped")
@@ -142,7 +143,7 @@ import json, sys
 from dataclasses import replace
 from pathlib import Path
 import jax, numpy as np
-from artjax.run import runner
+from artjax.run import launch
 from tests.artjax.run.test_sweep import TASKS, tiny
 
 assert jax.device_count() == 2
@@ -151,7 +152,7 @@ rows = {}
 for devices in (1, 2):
     cfg = tiny(out / f"d{devices}", sweep_tasks=TASKS + ("rubble_0.125",), seeds=1,
                devices=devices)  # 3 members: padded to 4 on 2 devices
-    state, _ = runner.run(cfg, progress=False)
+    state, _ = launch.train(cfg, progress=False)
     rows[devices] = [json.loads(l) for l in open(out / f"d{devices}" / "metrics.jsonl")]
     leaf = np.asarray(jax.tree.leaves(state.params)[0])[:3]
     rows[f"p{devices}"] = leaf.ravel()[:32].tolist()

@@ -1,0 +1,265 @@
+"""ART (Algorithm 1) and ART with a joint-data reward model (appendix D).
+
+The source teacher fits the reward model M on its own data D_T at init (paper eq. 2); in
+the adaptation window it fits the error model E on the student's D_S (eq. 3), runs PPO in
+the real environment dynamics with the reward M + E (eq. 4), and advises from the adapted
+policy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from artjax import ppo, reward_model
+from artjax.config import RunConfig
+from artjax.methods.base import FixedTeacher, Teacher
+
+NAN = np.float32(np.nan)  # numpy: no JAX work at import (`envs.xla_flags`)
+
+
+@struct.dataclass
+class ARTState:
+    """One seed's adaptive teacher: a PPO learner of its own plus the reward models."""
+
+    params: Any
+    opt_state: Any
+    env_state: Any
+    obs: jax.Array
+    mask: jax.Array
+    kl_coeff: jax.Array
+    key: jax.Array
+    env_steps: jax.Array  # the teacher's env steps in adaptation (not the student's)
+    m_params: Any
+    e_params: Any
+    buffer: reward_model.Buffer
+    m_metrics: dict  # M's fit on D_T (constant after init)
+    e_key: jax.Array  # E's fitting key: one held-out split for all of a seed's adaptations
+    d_t: Any = None  # D_T itself, kept only by art_joint (refits on D_T and D_S together)
+
+
+ADAPT_METRICS = (
+    "e_train_loss", "e_holdout_loss", "e_holdout_nonzero_loss", "m_on_student_loss",
+    "teacher_model_return", "teacher_target_return", "teacher_kl",
+)
+M_METRICS = ("m_train_loss", "m_holdout_loss", "m_holdout_nonzero_loss", "m_holdout_target_var")
+
+
+class ART(FixedTeacher):
+    """Adaptive Reward Teaching (paper Algorithm 1)."""
+
+    adapts = True
+    records = True
+    keeps_d_t = False
+    metric_names = M_METRICS + ("teacher_env_steps",) + ADAPT_METRICS
+
+    def __init__(self, env, config: RunConfig, teacher: Teacher, source_params,
+                 name: str = "art"):
+        super().__init__(name, teacher)
+        self.env = env
+        self.config = config
+        self.source_params = source_params
+        self.reward_net = reward_model.RewardNet(
+            config.reward_model, env.num_actions, len(env.observation_shape)
+        )
+        self.teacher_cfg = config.adapt.teacher_ppo
+        self.teacher_optimizer = ppo.make_optimizer(self.teacher_cfg)
+
+    def teacher_logits(self, mstate: ARTState, obs, mask):
+        logits, _ = self.teacher.network.apply(mstate.params, obs, mask)
+        return logits
+
+    def _teacher_policy(self, params):
+        net = self.teacher.network
+
+        def policy(obs, mask):
+            return net.apply(params, obs, mask)[0]
+
+        return policy
+
+    def init(self, key, env_params) -> ARTState:
+        """Collect D_T with the teacher in its own task and fit M on it (eq. 2); set up the
+        teacher's PPO learner in the student's environment (its dynamics, not its reward)."""
+        rm = self.config.reward_model
+        tc = self.teacher_cfg
+        env = self.env
+        k_dt, k_m, k_fit, k_env, k_e, k_run, k_efit = jax.random.split(key, 7)
+        params = self.teacher.params
+        policy = self._teacher_policy(params)
+
+        def reset(k, p, n):
+            obs, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k, n), p)
+            return obs, st, jax.vmap(env.action_mask, in_axes=(0, None))(st, p)
+
+        # D_T: omega steps of the teacher in its source task.
+        k_dt_reset, k_dt_roll = jax.random.split(k_dt)
+        n = tc.num_envs
+        obs, st, mask = reset(k_dt_reset, self.source_params, n)
+        length = max(1, -(-rm.teacher_steps // n))
+        _, traj = ppo.rollout(env, self.source_params, policy, None, st, obs, mask,
+                              k_dt_roll, length)
+        d_t = reward_model.Samples(
+            obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
+            reward=self._targets(traj.reward.reshape(-1)),
+        )
+        m_params = reward_model.init_params(self.reward_net, k_m, d_t.obs[:1])
+        m_params, m_metrics = reward_model.fit(self.reward_net, m_params, d_t, None, k_fit, rm)
+        # E starts at exactly 0 (a zero output layer): before its first fit, M + E = M.
+        e_params = reward_model.scale_head(
+            reward_model.init_params(self.reward_net, k_e, d_t.obs[:1]), 0.0
+        )
+        obs, st, mask = reset(k_env, env_params, n)
+        buffer = reward_model.buffer_init(rm.buffer_size, env.observation_shape, obs.dtype)
+        return ARTState(
+            params=params, opt_state=self.teacher_optimizer.init(params), env_state=st,
+            obs=obs, mask=mask, kl_coeff=jnp.float32(tc.kl_coeff), key=k_run,
+            env_steps=jnp.int32(0), m_params=m_params, e_params=e_params, buffer=buffer,
+            e_key=k_efit, d_t=d_t if self.keeps_d_t else None,
+            m_metrics={f"m_{k}": m_metrics[k] for k in
+                       ("train_loss", "holdout_loss", "holdout_nonzero_loss",
+                        "holdout_target_var")},
+        )
+
+    def record(self, mstate: ARTState, traj: ppo.Transition, last_obs=None) -> ARTState:
+        samples = reward_model.Samples(
+            obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
+            reward=traj.reward.reshape(-1),
+        )
+        return mstate.replace(buffer=reward_model.buffer_add(mstate.buffer, samples))
+
+    def _targets(self, reward):
+        """The reward models' regression targets: the rewards, or with `binarize` (the
+        authors' USAR variant) 1 where r > 0 and 0 elsewhere."""
+        if self.config.reward_model.binarize:
+            return (reward > 0).astype(jnp.float32)
+        return reward
+
+    def error(self, mstate: ARTState, obs, action):
+        """E(s, a), the learned correction of M toward the student's reward (eq. 3)."""
+        return self.reward_net.apply(mstate.e_params, obs, action)
+
+    def adapted_reward(self, mstate: ARTState, obs, action):
+        """M(s, a) + E(s, a) (rounded where `reward_model.rounding` says): the reward the
+        teacher adapts to (eq. 4)."""
+        r = self.reward_net.apply(mstate.m_params, obs, action) + self.error(mstate, obs, action)
+        return jnp.round(r) if self.config.reward_model.rounding == "round" else r
+
+    def reward_fn(self, mstate: ARTState):
+        """The rollout's reward transform in adaptation: the env's reward is replaced by
+        M + E of the (s, a) taken; the env supplies only the dynamics."""
+
+        def fn(reward, obs, action, next_obs, info):
+            return self.adapted_reward(mstate, obs, action)
+
+        return fn
+
+    def adapt(self, mstate: ARTState, key, env_params):
+        """Fit the reward models on the student's data, then TTI teacher PPO iterations in
+        the real dynamics with the adapted reward (eq. 4)."""
+        mstate, fit_metrics = self.fit_reward(mstate)
+        mstate, ppo_metrics = self._teacher_ppo(mstate, env_params)
+        return mstate, {**fit_metrics, **ppo_metrics}
+
+    def fit_reward(self, mstate: ARTState):
+        """ART: fit E on D_S to r - M(s, a) (eq. 3); M stays the source model."""
+        rm = self.config.reward_model
+        data = reward_model.buffer_samples(mstate.buffer)
+        data = data._replace(reward=self._targets(data.reward))
+        valid = reward_model.buffer_valid(mstate.buffer)
+        m_pred = self.reward_net.apply(mstate.m_params, data.obs, data.action)
+        residual = data.reward - m_pred
+        w = valid.astype(jnp.float32)
+        m_on_student = jnp.sum(w * residual**2) / jnp.maximum(w.sum(), 1.0)
+        # The same split every adaptation (a fixed per-seed key), so E's held-out samples
+        # were never trained on by an earlier fit.
+        e_params, e_metrics = reward_model.fit(
+            self.reward_net, mstate.e_params, data, valid, mstate.e_key, rm, targets=residual,
+            rewards=data.reward,
+        )
+        return mstate.replace(e_params=e_params), {
+            "e_train_loss": e_metrics["train_loss"],
+            "e_holdout_loss": e_metrics["holdout_loss"],
+            "e_holdout_nonzero_loss": e_metrics["holdout_nonzero_loss"],
+            "m_on_student_loss": m_on_student,
+        }
+
+    def _teacher_ppo(self, mstate: ARTState, env_params):
+        """TTI teacher PPO iterations in the real dynamics with the reward M + E."""
+        tc = self.teacher_cfg
+        reward_fn = self.reward_fn(mstate)
+
+        def iteration(ms: ARTState, _):
+            k_roll, k_upd, k_next = jax.random.split(ms.key, 3)
+            ms, traj, _, m = ppo.iteration(
+                self.env, env_params, self.teacher.network, self.teacher_optimizer, tc, ms,
+                ms.env_steps, k_roll, k_upd, reward_fn=reward_fn,
+            )
+            episodes = traj.episode_done.sum()
+            # Returns under the model reward M + E and, for the record, under the true
+            # target reward (the env's own episode statistic; the teacher never sees it).
+            model_return = traj.reward.sum() / jnp.maximum(episodes, 1)
+            true_return = jnp.where(
+                episodes > 0, traj.episode_return.sum() / jnp.maximum(episodes, 1), NAN
+            )
+            ms = ms.replace(key=k_next, env_steps=ms.env_steps + tc.batch_size)
+            return ms, (model_return, true_return, m["kl"])
+
+        mstate, (model_ret, true_ret, kl) = jax.lax.scan(
+            iteration, mstate, None, length=self.config.adapt.iterations
+        )
+        last = max(1, self.config.adapt.iterations // 10)  # the last 10% of the iterations
+        metrics = {
+            "teacher_model_return": model_ret[-last:].mean(),
+            "teacher_target_return": jnp.nanmean(true_ret[-last:]),
+            "teacher_kl": kl.mean(),
+        }
+        return mstate, metrics
+
+    def empty_adapt_metrics(self):
+        return {k: NAN for k in ADAPT_METRICS}
+
+    def state_metrics(self, mstate: ARTState):
+        return {**mstate.m_metrics, "teacher_env_steps": mstate.env_steps}
+
+
+class ARTJoint(ART):
+    """ART with one reward model fitted on the teacher's and the student's data together
+    and no error model (paper appendix D): at each adaptation M is refitted (warm-started
+    from the current M) on D_T (source rewards) and D_S (target rewards) at once; E stays
+    exactly 0, so the teacher adapts to M alone. Metrics keep ART's names: `e_*` are the
+    joint fit's losses on the joint data, `m_on_student_loss` the refitted M on D_S."""
+
+    keeps_d_t = True
+
+    def __init__(self, env, config: RunConfig, teacher: Teacher, source_params):
+        super().__init__(env, config, teacher, source_params, name="art_joint")
+
+    def joint_samples(self, mstate: ARTState):
+        """D_T and D_S as one dataset: `(samples, valid)` (D_S's unfilled slots invalid)."""
+        d_s = reward_model.buffer_samples(mstate.buffer)
+        d_s = d_s._replace(reward=self._targets(d_s.reward))
+        data = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]),
+                            mstate.d_t, d_s)
+        valid = jnp.concatenate([
+            jnp.ones(mstate.d_t.reward.shape, bool), reward_model.buffer_valid(mstate.buffer)
+        ])
+        return data, valid
+
+    def fit_reward(self, mstate: ARTState):
+        rm = self.config.reward_model
+        data, valid = self.joint_samples(mstate)
+        m_params, m = reward_model.fit(self.reward_net, mstate.m_params, data, valid,
+                                       mstate.e_key, rm)
+        d_s = reward_model.buffer_samples(mstate.buffer)
+        w = reward_model.buffer_valid(mstate.buffer).astype(jnp.float32)
+        err = self._targets(d_s.reward) - self.reward_net.apply(m_params, d_s.obs, d_s.action)
+        return mstate.replace(m_params=m_params), {
+            "e_train_loss": m["train_loss"],
+            "e_holdout_loss": m["holdout_loss"],
+            "e_holdout_nonzero_loss": m["holdout_nonzero_loss"],
+            "m_on_student_loss": jnp.sum(w * err**2) / jnp.maximum(w.sum(), 1.0),
+        }
