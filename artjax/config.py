@@ -95,7 +95,7 @@ class PPOConfig:
     # every loss term is a mean over samples). 0 = automatic: `ppo.AUTO_MICROBATCH` (64)
     # for the convolutional kinds on the CPU, where a 256-sample pass of the authors' CNN
     # outgrows the caches and its element-wise work runs at memory speed (RESULTS.md,
-    # session 15); the whole minibatch otherwise.
+    # "PPO"); the whole minibatch otherwise.
     microbatch_size: int = 0
 
     @property
@@ -121,7 +121,7 @@ class AdviceConfig:
     had sampled: the authors' bias, to reproduce them). The default departs from SPEC.md on
     measurement: on USAR, "student" collapsed the student's entropy and left it at 0.27
     return after advice stopped, against 1.02 with "mixture" and 0.49 without advice
-    (benchmarks/RESULTS.md, "ART and its baselines").
+    (benchmarks/RESULTS.md, "ART and the paper's figures").
     """
 
     initial_rate: float = 0.0

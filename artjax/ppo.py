@@ -138,15 +138,12 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     are kept) and `bootstrap_value` = V(final_obs) where truncated (0 elsewhere).
 
     V(obs) runs in blocks of at most `VALUE_BLOCK` observations (whole rollout steps), so
-    the critic's products have more rows than the env batch's (64 for USAR, where the
-    authors' CNN ran its rollout's critic at about two thirds of its update's speed per
-    sample) while a block's activations stay in cache (the critic alone over 8192 USAR
-    observations, one core: 542 / 518 / 597 / 710 ms in blocks of 64 / 128 / 256 / 512;
-    RESULTS.md, session 15). V(final_obs) is needed only where an episode was truncated (a few
-    per rollout: USAR truncates at 500 steps, its rollouts are 128 long): those entries
-    are gathered, truncated ones first, and the critic runs on `num_envs` of them at a
-    time for as many blocks as there are truncations (`lax.while_loop`, usually one);
-    computing it on every step's `final_obs` was a third of the rollout's network work."""
+    the critic's products have more rows than the env batch's while a block's activations
+    stay in cache (benchmarks/RESULTS.md, "PPO"). V(final_obs) is needed only where an
+    episode was truncated (a few per rollout: USAR truncates at 500 steps, its rollouts are
+    128 long): those entries are gathered, truncated ones first, and the critic runs on
+    `num_envs` of them at a time for as many blocks as there are truncations
+    (`lax.while_loop`, usually one), not on every step's `final_obs`."""
     length, n = traj.reward.shape
     if value_fn is None:
         zeros = jnp.zeros((length, n), jnp.float32)
@@ -155,7 +152,7 @@ def _add_values(traj: Transition, final_obs: jax.Array, value_fn: Callable | Non
     value = traj.value
     if value is None:
         # whole steps per block, a divisor of the length: the critic sees a plain batch
-        # (lax.map's own batching vmaps it, which cost a relayout copy of the CNN's blocks)
+        # (lax.map's own batching vmaps it, which costs a relayout copy of the CNN's blocks)
         per_block = max(d for d in range(1, length + 1)
                         if length % d == 0 and (d * n <= VALUE_BLOCK or d == 1))
         blocks = traj.obs.reshape((length // per_block, per_block * n, *traj.obs.shape[2:]))
@@ -396,12 +393,12 @@ def shuffled_indices(key: jax.Array, n: int) -> jax.Array:
 
     Up to 8192 samples (b = ceil(log2 n) <= 13 bits of index), the sort is of n uint32
     words holding 32 - b random bits above the sample's index: one operand, where an
-    argsort sorts (random word, index) pairs, which took 9% longer a whole PPO update on
-    USAR (batch 8192, one core; jax.random.permutation makes several rounds of such
-    sorts). The price is ties among fewer random bits: a sample shares its random bits
-    with another with probability about n / 2^(32-b) (1.6% of them at n = 8192, 0.02% at
-    1000), and a tied pair stays in batch order, next to each other, so mostly in one
-    minibatch. Larger batches take the argsort of 32-bit random words."""
+    argsort sorts (random word, index) pairs (a whole USAR PPO update about 9% slower;
+    jax.random.permutation makes several rounds of such sorts). The price is ties among
+    fewer random bits: a sample shares its random bits with another with probability
+    about n / 2^(32-b) (1.6% of them at n = 8192), and a tied pair stays in batch order,
+    next to each other, so mostly in one minibatch. Larger batches take the argsort of
+    32-bit random words."""
     bits = max(1, (n - 1).bit_length())
     if bits > PACKED_SHUFFLE_MAX_BITS:
         return jnp.argsort(jax.random.bits(key, (n,)))
@@ -418,10 +415,10 @@ def microbatch_size(cfg: PPOConfig, backend: str | None = None) -> int:
 
     Automatic: `AUTO_MICROBATCH` for the convolutional networks on the CPU, else the whole
     minibatch. A 256-sample forward and backward pass of the authors' CNN holds about 80 MB
-    of activations and their gradients, past this machine's caches, so its element-wise
-    work (ReLUs, im2col copies, Winograd's transforms, the pool) ran at memory speed; in
+    of activations and their gradients, past a CPU's caches, so its element-wise work
+    (ReLUs, im2col copies, Winograd's transforms, the pool) runs at memory speed; in
     64-sample parts, taken one after another and their gradients averaged, the same
-    minibatch step ran about 2x faster on one core (RESULTS.md, session 15). On an
+    minibatch step runs about 2x faster on one core (benchmarks/RESULTS.md, "PPO"). On an
     accelerator the whole minibatch is one pass."""
     if cfg.microbatch_size:
         return cfg.microbatch_size

@@ -29,10 +29,8 @@ def preset(env: str) -> RunConfig:
         lr=1e-3, gae_lambda=0.8, num_envs=16, rollout_length=32, minibatch_size=256,
         num_epochs=3, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(64, 64)),
     )
-    # USAR's network: the cheapest measured to learn its target task (issue 3, item 7;
-    # benchmarks/RESULTS.md, session 13): `objects` 32x32 reached 0.92 mean return over 5
-    # seeds at 4M steps and 1.03 at 7M (64x64: 0.91 / 1.06 at 2.4x the FLOPs; 16x16 and
-    # one layer of 32 reached 0.9 only at 6-7M, with seeds stuck near 0.75).
+    # USAR's network: `objects` 32x32, the cheapest that learns its target task (past 0.9
+    # mean return over 5 seeds by 4M steps; benchmarks/RESULTS.md, "PPO").
     usar_ppo = PPOConfig(
         lr=2e-3, gae_lambda=0.8, num_envs=64, rollout_length=128, minibatch_size=256,
         num_epochs=4, entropy_coef=0.01, network=NetworkConfig(kind="objects", hidden=(32, 32)),
@@ -64,8 +62,8 @@ def preset(env: str) -> RunConfig:
             reward_model=RewardModelConfig(teacher_steps=65_536, buffer_size=131_072),
         ),
     }
-    # USAR 10 rubble keeps the 64x64 `objects` MLP its results were measured with (the
-    # narrower USAR network was not checked on it).
+    # USAR 10 rubble uses the 64x64 `objects` MLP: the narrower USAR network is not
+    # checked on it.
     usar10_ppo = replace(usar_ppo, lr_schedule=((0, 2e-3), (3_000_000, 1e-4)),
                          network=NetworkConfig(kind="objects", hidden=(64, 64)))
     presets["usar10"] = replace(

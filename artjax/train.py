@@ -144,7 +144,8 @@ class Trainer:
         )
         mask = jax.vmap(self.env.action_mask, in_axes=(0, None))(env_state, env_params)
         params = self.method.init_student(self.network.init(k_net, obs[:1], mask[:1]))
-        # The method's key is derived apart, so a no-advice student's stream is unchanged.
+        # The method's key is derived apart, so the student's stream is the same under
+        # every method.
         method_state = self.method.init(jax.random.fold_in(key, 7), env_params)
         return TrainState(
             params=params,

@@ -87,7 +87,7 @@ def checkout_module(checkout: str, side: str):
     spec.loader.exec_module(mod)
     if not hasattr(mod, "_Worker"):
         raise SystemExit(f"--{side} {checkout}: its ppo_throughput has no lockstep workers "
-                         "(before session 15); run without --persistent")
+                         "(an older checkout); run without --persistent")
     return mod
 
 

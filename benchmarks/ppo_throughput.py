@@ -170,7 +170,7 @@ def jax_updater(network: str, seeds: int, devices: int = 1,
                                                  executed=True),
            "conv_algorithm": net.conv_algorithm, "hidden": list(net.hidden),
            # every layer run by Winograd and its tile (results_section reads them; rows
-           # from before session 19 carry the 7x7x64 layer's `winograd_tile` instead)
+           # without this field name only the 7x7x64 layer's `winograd_tile`)
            "winograd_layers": winograd_layers(net, env.observation_shape),
            "flops_per_step_factor": forwards_per_step(cfg.ppo.num_epochs)}
     return row, update
@@ -221,10 +221,10 @@ def pinned_popen(cmd: list[str], core: int | None, **kwargs) -> subprocess.Popen
 def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
     """The seeds split over `processes` JAX processes run at once, each pinned to a core
     of its own before JAX starts (XLA sizes its thread pool from the affinity mask, so
-    each runs single-threaded), their `one_jax` rows combined. On this 2-core machine one
-    pinned process ran a 1-seed `objects` update 1.3x faster than XLA's two threads did
-    (81.6 vs 106 ms); whether that makes two pinned processes beat host devices in one
-    process is what this row measures.
+    each runs single-threaded), their `one_jax` rows combined. One pinned process runs a
+    1-seed `objects` update about 1.3x faster than XLA's two threads (benchmarks/RESULTS.md,
+    "Scale"); whether that makes two pinned processes beat host devices in one process is
+    what this row measures.
     Steps/s is the job's: all seeds' steps per update over the slowest process's update
     time (a process with fewer seeds finishes earlier and then idles its core; the sum of
     the processes' rates would overstate an uneven split). First update and peak RSS:
@@ -257,10 +257,10 @@ def pinned(network: str, seeds: int, processes: int, updates: int) -> dict:
 
 # --- lockstep: the rows timed in turn, update by update, in one run ------------------------
 PROTOCOL = "@lockstep "
-# The layout of each regime's JAX side in `--lockstep`, at issue 9's 5 seeds: its best
-# measured (RESULTS.md), for both the seeds over 5 host devices in one process. For the CNN
-# that is 1.14-1.39x faster than 3 + 2 seeds in two pinned processes (whose 2-seed core
-# idles a third of each update; session 18); sessions 15-17 read the CNN at 2 seeds, 1 + 1.
+# The layout of each regime's JAX side in `--lockstep` at 5 seeds, the fastest for both:
+# the seeds over 5 host devices in one process (for the CNN faster than 3 + 2 seeds in two
+# pinned processes, whose 2-seed core idles a third of each update; benchmarks/RESULTS.md,
+# "Scale").
 LOCKSTEP_LAYOUT = {"authors_cnn": ("devices", 5), "objects": ("devices", 5)}
 
 

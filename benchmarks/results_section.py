@@ -154,8 +154,8 @@ def _readings(part: dict) -> str:
 
 def _winograd_text(part: dict) -> str:
     """The convolutions the run's JAX CNN rows ran by Winograd and their tiles: rows from
-    before session 19 carry no `winograd_layers` and ran only the 7x7x64 layer so, by
-    their `winograd_tile` (rows from before F(6x6, 2x2), session 17, carry none: F(3x3))."""
+    without `winograd_layers` ran only the 7x7x64 layer so, named by their `winograd_tile`
+    (rows with neither: F(3x3))."""
     from artjax.nn import winograd
 
     jax_rows = [r for r in part.get("rows", [])
@@ -368,7 +368,7 @@ def _lockstep_targets(ls: dict) -> list[list[str]]:
     rows.append(["PPO, compact network, 5 seeds: >= 20x the torch peer",
                  f"{c5['median']['ratio_vs_torch']:.2f}x ({where(c5)})" if five else "not measured",
                  _speed(c5["median"]["ratio_vs_torch"] >= 20 if five else None)])
-    # The issue's targets are at 5 seeds; a run read at another count (sessions 15-17: 2)
+    # The targets are at 5 seeds; a run read at another count (e.g. 2)
     # is shown, not judged.
     off = cnn is not None and cnn["seeds"] != 5
     unjudged = f"not judged (read at {cnn['seeds']} seeds, not 5)" if off else None
@@ -456,7 +456,7 @@ def target_rows(env_t, ppo_t, art_t) -> list[str]:
                      f"{len(rc)} run(s) recompiled over {art_t['rechecked']} re-run chunks"
                      + (": " + ", ".join(f"{e} {m}" for e, m in rc) if rc else ""),
                      _holds(not rc if comp else None)])
-    return _table(["target (issue 9)", "measured", "holds"], rows)
+    return _table(["target", "measured", "holds"], rows)
 
 
 def render(s: dict) -> str:
@@ -486,7 +486,7 @@ def render(s: dict) -> str:
         sections += [("The ART pipeline: time split, compile time, recompilation", lines)]
     if "skiing" in parts:
         sections += [("Skiing: the callback's overhead", skiing_rows(parts["skiing"]))]
-    body += ["", "### Issue 9 targets", ""] + target_rows(env_t, ppo_t, art_t)
+    body += ["", "### Speed targets", ""] + target_rows(env_t, ppo_t, art_t)
     for title, lines in sections:
         body += ["", f"### {title}", ""] + lines
     if parts:

@@ -12,8 +12,8 @@ reported: an option may change float rounding (a wider vector changes a reductio
 order) or, for the experimental ones, the arithmetic itself.
 
 Which options pay is a property of the machine and the XLA version, so this is a tool to
-rerun, not a setting: on the AMD EPYC of session 21 none of those tried beat the
-defaults (RESULTS.md).
+rerun, not a setting: on the machine of benchmarks/RESULTS.md none of those tried beat the
+defaults ("Things that did not pay").
 
     python benchmarks/xla_options.py --pin-core \\
         --option xla_cpu_enable_concurrency_optimized_scheduler=true \\

@@ -125,7 +125,7 @@ class Worker:
     def step(self, group: int) -> None:
         """Step the slots of step group `group` (two groups may be in flight: the pool's
         pipelined half-batches; commands run in the order they arrive). The rows are read
-        into Python lists once (iterating numpy scalars per frame cost about 5% of the
+        into Python lists once (iterating numpy scalars per frame costs about 5% of the
         emulation)."""
         v = self.v
         actions = self.actions or []

@@ -9,15 +9,14 @@ emulator advances in ONE host call per agent step, inside the same `lax.scan` as
 policy. The callback is `jax.experimental.buffer_callback` by default (`callback="buffer"`:
 the host function reads XLA's input buffer and writes its result in place) or
 `jax.pure_callback` (`callback="pure"`: it `device_put`s its operand and converts its
-result on every call, which cost about 0.1 ms a call here, most of the JAX side of a
-Skiing step; benchmarks/RESULTS.md). ALE holds the GIL while it emulates, so threads
-would not run in parallel; the emulators live in worker processes (`envs/_ale_worker.py`,
-started without JAX), and a step's inputs and outputs travel through one shared-memory
-block (rows indexed by slot), the pipes carrying only a few bytes of command per worker
-and step. With `inline=True`
-worker 0 is the calling process itself: it emulates its share inside the step call while
-the worker processes emulate theirs (where the workers take every core, the caller would
-otherwise only wait).
+result on every call, which costs about 0.1 ms a call, most of the JAX side of a Skiing
+step; benchmarks/RESULTS.md, "Skiing's host bridge"). ALE holds the GIL while it
+emulates, so threads would not run in parallel; the emulators live in worker processes
+(`envs/_ale_worker.py`, started without JAX), and a step's inputs and outputs travel
+through one shared-memory block (rows indexed by slot), the pipes carrying only a few
+bytes of command per worker and step. With `inline=True` worker 0 is the calling process
+itself: it emulates its share inside the step call while the worker processes emulate
+theirs (where the workers take every core, the caller would otherwise only wait).
 
 Handles and slots
 -----------------
@@ -844,7 +843,7 @@ def pool_step(handle, slot, seq, reset, frame_actions, callback="buffer"):
     The callback takes one operand and returns one result (the inputs packed into an int32
     row, the RAM and the reward's 4 bytes into a uint8 row): `jax.pure_callback` pays a
     `device_put` per operand and a conversion per result on every call, which with five
-    operands and two results cost more than the JAX side of the whole env step.
+    operands and two results would cost more than the JAX side of the whole env step.
     `callback`: the host-call mechanism (`CALLBACKS`, module doc).
     """
     packed = _pack_step(handle, slot, seq, reset, frame_actions)

@@ -49,9 +49,9 @@ class Environment:
     has_action_mask: bool = False
     # True where `step` should encode the observation of the state it returns (`observe`)
     # instead of selecting between the ended step's and the reset's encodings (the reset's
-    # own encoding is then dead code). Measured env by env on one core, 1024 envs: cheaper
-    # where the encoding is a few writes into a grid (USAR 0.92x, navigation 0.79x the
-    # select's time), dearer for Pacman's feature search (1.6x), so it is opt-in.
+    # own encoding is then dead code). Cheaper where the encoding is a few writes into a
+    # grid (USAR, navigation), dearer for Pacman's feature search, so it is opt-in
+    # (benchmarks/RESULTS.md, "Environments").
     observe_returned_state: bool = False
 
     # --- tasks -------------------------------------------------------------------------

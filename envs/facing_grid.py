@@ -61,7 +61,7 @@ def encode(
 
     `object_cells` (k, 2) must be distinct cells (rubble and victim never share one); the
     agent is written last, so it hides whatever it stands on, as in MiniGrid. Two flat
-    scatters were about 3x cheaper under `vmap` than painting with whole-grid selects.
+    scatters are about 3x cheaper under `vmap` than painting with whole-grid selects.
     """
     w, h, c = base.shape
     flat = base.reshape(w * h, c)

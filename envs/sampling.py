@@ -2,12 +2,12 @@
 
 A reset runs inside every auto-resetting step, under `vmap`, so its cost is paid on each
 step of each env. `jax.random.categorical`/`permutation` each hash several keys; one
-`jax.random.bits` draw turned into indices by modular arithmetic was about 10x cheaper here
-(see benchmarks/RESULTS.md). The modulo bias is below 1e-9 for the small ranges used.
+`jax.random.bits` draw turned into indices by modular arithmetic is about 10x cheaper. The
+modulo bias is below 1e-9 for the small ranges used.
 
-A draw's cost grows with its words (threefry makes two per call: 22 words took 180 ns per
-env here, 4 words 45 ns), so several small choices share a word as the digits of one
-mixed-radix number (`packed_ints`); the joint bias stays below `MAX_PACKED / 2**32`, 1e-6.
+A draw's cost grows with its words (threefry makes two per call), so several small choices
+share a word as the digits of one mixed-radix number (`packed_ints`); the joint bias stays
+below `MAX_PACKED / 2**32`, 1e-6.
 """
 
 from __future__ import annotations

@@ -242,7 +242,7 @@ class Skiing(Environment):
     `inline`: worker 0 is this process (`envs.ale_pool.AlePool`); "auto" where the workers
     take every core and the rollout is not pipelined.
     `callback`: how XLA calls the pool, "buffer" (`jax.experimental.buffer_callback`, the
-    default) or "pure" (`jax.pure_callback`, about 0.1 ms more per call here); the two
+    default) or "pure" (`jax.pure_callback`, about 0.1 ms more per call); the two
     give the same trajectories (`envs.ale_pool` module doc).
     `sequential_schedule` (after construction): whether this process's XLA uses the
     memory-ordered CPU schedule the env asks for (`envs.xla_flags`; False where JAX had
@@ -274,9 +274,9 @@ class Skiing(Environment):
         # XLA's default CPU schedule orders a program to run many operations at once, so
         # a rollout's loop body runs on XLA's worker threads, where every host callback
         # pays for a Python thread state and thread hand-overs. Its memory-ordered
-        # schedule keeps the step in the calling thread: a rollout step's JAX side with a
-        # no-op host function 79 -> 24 us (2 seeds x 8 envs, benchmarks/RESULTS.md). A
-        # process-wide setting (`envs.xla_flags`), so asked for before JAX starts.
+        # schedule keeps the step in the calling thread (a rollout step's JAX side about 3x
+        # cheaper; benchmarks/RESULTS.md, "Skiing's host bridge"). A process-wide setting
+        # (`envs.xla_flags`), so asked for before JAX starts.
         self.sequential_schedule = xla_flags.request(
             "xla_cpu_enable_concurrency_optimized_scheduler", "false",
             "each Skiing step's host callback then costs about 0.05 ms more")
@@ -285,11 +285,10 @@ class Skiing(Environment):
                 raise ValueError(f"{arg} must be True, False or 'auto', got {value!r}")
         cores = _usable_cores()
         if pipeline == "auto":
-            # Measured on 2 cores (benchmarks/RESULTS.md): the pipelined rollout is the
-            # faster one when a core is left for the trainer (1 worker: +12-31% agent
-            # steps/s), the slower one when the workers take every core (2 workers: -5 to
-            # -17%: the main process's doubled callback and dispatch work then competes
-            # with the emulators).
+            # The pipelined rollout is the faster one when a core is left for the trainer,
+            # the slower one when the workers take every core (the main process's doubled
+            # callback and dispatch work then competes with the emulators;
+            # benchmarks/RESULTS.md, "Skiing's host bridge").
             pipeline = int(num_workers) < cores
         if inline == "auto":
             # Where the workers take every core and the rollout is not pipelined, the main

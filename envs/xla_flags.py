@@ -3,8 +3,8 @@
 Some XLA settings are read once per process, when JAX creates its backends, and cannot be
 given to one program: `jax.jit(..., compiler_options=...)` accepts
 `xla_cpu_enable_concurrency_optimized_scheduler` but the CPU compiler does not use it there
-(the compiled schedule is the default's; only `XLA_FLAGS` changes it, measured in session
-11). An env whose programs need such a setting asks for it when it is constructed:
+(the compiled schedule is the default's; only `XLA_FLAGS` changes it). An env whose
+programs need such a setting asks for it when it is constructed:
 `request` adds the flag where JAX has not started yet, leaves a value the user set in
 `XLA_FLAGS` alone, and otherwise warns once with the fix.
 """

@@ -8,22 +8,18 @@ On a clean machine (CI: a fresh clone, an empty cache) most of the suite's time 
 compiling programs that then run for milliseconds, so the tests compile cheaply:
 `--xla_backend_optimization_level=1` (the default is 2 or more) leaves every HLO pass as it
 is and lowers only how hard LLVM optimises the machine code; `--xla_cpu_use_fusion_emitters
-=false` has XLA:CPU fuse and emit its loops the older way (its element-wise emitter, not the
-MLIR fusion emitters): the same HLO from JAX, fused a little differently (a tiny PPO chunk:
-269 fusions instead of 346). Measured cold on the AMD EPYC CI-sized machine (RESULTS.md,
-sessions 9 and 23): a tiny PPO chunk compiles in 6.3-8.0 s with XLA's defaults, 3.1 s at
-level 1, 2.0-2.5 s at level 1 without the emitters; test_baselines.py and test_methods.py
-take 183 s at level 1 and 124 s without the emitters too.
-Level 0 compiles faster still but was dropped twice: its code runs far slower where a test
-does real work (the authors' CNN teacher over 64 USAR episodes: 437 s instead of 30 s), and
-without the emitters it broke test_distributed.py's bit-equality of a 2 + 1 seed
-two-process run with a 3-seed one (parameters 9e-10 apart), which holds at level 1 with
-the emitters on or off (session 23).
-Fused sums may round differently in the last bit without the emitters (RESULTS.md, session
-21); the bit-exactness checks compare programs built alike (both sides in this process or
-in its children), and test_train.py runs its determinism test once more with XLA's own
-defaults (ARTJAX_TEST_XLA_DEFAULTS=1 takes both flags out of XLA_FLAGS, inherited ones
-included), the code users get.
+=false` has XLA:CPU fuse and emit its loops with its element-wise emitter, not the MLIR
+fusion emitters: the same HLO from JAX, fused a little differently. Together they make a
+tiny PPO chunk compile about 3x faster than XLA's defaults (benchmarks/RESULTS.md, "Scale").
+Level 0 compiles faster still but is not used: its code runs far slower where a test does
+real work (the authors' CNN teacher over 64 USAR episodes), and without the emitters it
+breaks test_distributed.py's bit-equality of a 2 + 1 seed two-process run with a 3-seed
+one, which holds at level 1 with the emitters on or off.
+Fused sums may round differently in the last bit without the emitters; the bit-exactness
+checks compare programs built alike (both sides in this process or in its children), and
+test_train.py runs its determinism test once more with XLA's own defaults
+(ARTJAX_TEST_XLA_DEFAULTS=1 takes both flags out of XLA_FLAGS, inherited ones included),
+the code users get.
 Child processes that the tests start inherit the flags (`tests.artjax.helpers.child_env`),
 so parent and child compile alike. Set either flag in XLA_FLAGS to override it.
 The cache lives in the temp dir between runs: a second run on one machine is warm, so time

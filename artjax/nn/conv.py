@@ -30,9 +30,8 @@ def pooled_layer(cfg: NetworkConfig, index: int) -> bool:
     return cfg.kind == "authors_cnn" and index == 0
 
 
-# per tile m, the input channels from which Winograd measured faster than im2col
-# (`conv_algorithm="auto"`): m = 3 and 6 at 64 (sessions 12 and 17), m = 7 at 32 (session
-# 19, the authors' 8x8x32 layer); m = 2, and m = 3 or 6 below 64 channels, never did
+# per tile m, the input channels from which Winograd is faster than im2col on the CPU
+# (`conv_algorithm="auto"`; benchmarks/RESULTS.md, "PPO"); m = 2 never is
 WINOGRAD_MIN_CHANNELS = {3: 64, 6: 64, 7: 32}
 
 
@@ -44,8 +43,8 @@ def conv_algorithm(cfg: NetworkConfig, in_shape: tuple[int, ...]) -> str:
     `winograd.tile_for`'s m and at least `WINOGRAD_MIN_CHANNELS[m]` input channels: the
     authors' CNN's 7x7x64 -> 6x6x128 layer (one tile of m = 6) and 8x8x32 -> 7x7x64 layer
     (one tile of m = 7). Its 17x17x3 layer stays im2col (3 channels: the transforms cost
-    more than the products), as do padded tiles (the 8x8x32 layer as m = 2 or 3 was on par
-    or slower) and m = 2 (never measured faster)."""
+    more than the products), as do padded tiles (the 8x8x32 layer as m = 2 or 3 is on par
+    or slower) and m = 2 (never faster)."""
     if cfg.conv_algorithm != "auto":
         return cfg.conv_algorithm
     if jax.default_backend() != "cpu":

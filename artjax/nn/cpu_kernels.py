@@ -2,7 +2,7 @@
 layer with its pool folded into the products, and a dense layer that reads Winograd's block
 layout. Each has the parameters and the value of the plain flax layers it replaces
 (`nn.Conv`, `nn.max_pool`, `nn.Dense`), so checkpoints move freely between them; on the
-CPU XLA's own convolutions for these small kernels ran at a small fraction of its
+CPU XLA's own convolutions for these small kernels run at a small fraction of its
 matrix-product speed (benchmarks/RESULTS.md, "PPO")."""
 
 from __future__ import annotations
@@ -20,16 +20,15 @@ class Conv2x2(nn.Module):
     views of the input are concatenated along channels (im2col) and multiplied by the kernel
     reshaped to (4 C, out). Same parameters (`kernel` (2, 2, C, out), `bias`), the same
     initialisation and the same result as `nn.Conv(out, (2, 2), padding="VALID")`; on the
-    CPU, XLA's convolutions for these small kernels (the backward pass above all) ran at a
+    CPU, XLA's convolutions for these small kernels (the backward pass above all) run at a
     small fraction of its matrix-product speed.
 
     The product is taken on the patches flattened to 2-D, (N H W, 4 C) @ (4 C, out): with
     the 4-D patches as the operand, the kernel's gradient contracts over three axes at once,
-    which XLA:CPU ran 2-4x slower than the same sums as one 2-D product (the authors' CNN's
-    first layer: 12.8 ms vs 3.4 ms a 256-sample minibatch). Autodiff's input gradient (a
-    product, then the four shifted views' gradients added back) beat a hand-written "full"
-    convolution of the padded gradient (3.95 ms vs 6.84 ms for the last layer), so it is
-    left to autodiff.
+    which XLA:CPU runs several times slower than the same sums as one 2-D product. The
+    input gradient is left to autodiff (a product, then the four shifted views' gradients
+    added back), which is faster than a hand-written "full" convolution of the padded
+    gradient (benchmarks/RESULTS.md, "Things that did not pay").
 
     `algorithm="winograd"` computes the same convolution by `artjax.nn.winograd.conv2x2`
     (F(m x m, 2 x 2), m by `winograd.tile_for`: F(6x6, 2x2) on a 7x7 input, 2.94x fewer
@@ -63,17 +62,16 @@ def pooled_product(patches: tuple[jax.Array, ...], kernel: jax.Array) -> jax.Arr
     pool offset, and a kernel (K, N): a convolution's output max-pooled over the offsets.
 
     Forward: one product per offset and an element-wise maximum of their outputs. As one
-    product of the stacked patches and a max over its leading axis, XLA:CPU fused the
-    product with the max into one kernel that ran 2.2x slower (the authors' CNN's first
-    layer over 8192 USAR observations in blocks of 128, one core: 243 vs 111 ms; the
-    critic after each rollout and the actor at every rollout step run it so).
+    product of the stacked patches and a max over its leading axis, XLA:CPU fuses the
+    product with the max into one kernel that runs about 2x slower (the critic after each
+    rollout and the actor at every rollout step run this forward pass alone).
     Backward: the gradient goes to the first maximal offset (as `nn.max_pool`'s and
     torch's pooling gradients do), by a chain of selects, instead of jnp's even split
     among ties (an equality mask, its count and a division over the whole input); the
     kernel's gradient is one product, `patches^T g`, shaped (K, N): autodiff of the plain
-    product under `vmap` (how every run calls the network: over seeds) gave XLA:CPU the
-    (N, K) product `g^T patches` instead, which for the first layer (K = 12, N = 32) ran 2x
-    slower on one core (3.5-3.7 ms against 1.7-1.9 ms a 256-sample minibatch)."""
+    product under `vmap` (how every run calls the network: over seeds) gives XLA:CPU the
+    (N, K) product `g^T patches` instead, which for the first layer (K = 12, N = 32) runs
+    about 2x slower on one core."""
     return _pooled_product_fwd(patches, kernel)[0]
 
 
@@ -110,16 +108,14 @@ class Conv2x2ReLUPool(nn.Module):
     Computed so that nothing runs on the pool's 6-D (..., H/2, 2, W/2, 2, C) view: the
     im2col patches are gathered separately for each of the four pool offsets, one product
     each, and the pool is their element-wise maximum (`pooled_product`), taken before the
-    bias and the ReLU (both monotone, so the order does
-    not change the value). With the pool as a reshape and a max after the ReLU, the ReLU,
-    the max and their gradients on the 6-D view cost about as much as the layer's products
-    (27 of 199 ms of a 256-sample forward and backward pass of both towers on one core:
-    XLA:CPU's element-wise loops over high-rank broadcast shapes are slow), and jnp's max
-    gradient (an equality mask, its count and a division) alone 14 ms. Whole PPO updates:
-    RESULTS.md, session 12. Where several entries of a window tie for the maximum the
-    gradient goes to the first in (row, column) order, as `nn.max_pool`'s does. The
-    convolution's outputs in an odd last row or column, which the pool drops, are not
-    computed."""
+    bias and the ReLU (both monotone, so the order does not change the value). With the
+    pool as a reshape and a max after the ReLU, the ReLU, the max and their gradients on
+    the 6-D view cost about as much as the layer's products (XLA:CPU's element-wise loops
+    over high-rank broadcast shapes are slow), jnp's max gradient (an equality mask, its
+    count and a division) about half of it. Where several entries of a window tie for the
+    maximum the gradient goes to the first in (row, column) order, as `nn.max_pool`'s
+    does. The convolution's outputs in an odd last row or column, which the pool drops,
+    are not computed."""
 
     features: int
 

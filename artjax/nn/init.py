@@ -1,5 +1,5 @@
 """Initialisers of the dense layers: scaled normal (variance scaling), not flax's orthogonal
-one, whose QR decomposition under `vmap` deadlocked XLA's CPU thread pool (DESIGN.md)."""
+one, whose QR decomposition under `vmap` can deadlock XLA's CPU thread pool (DESIGN.md)."""
 
 from __future__ import annotations
 

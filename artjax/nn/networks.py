@@ -143,7 +143,7 @@ def count_flops(cfg: NetworkConfig, obs_shape: tuple[int, ...], num_actions: int
     figure against the matmul peak is defined by). `executed=True` counts the products
     actually run instead: a Winograd layer (`conv_algorithm`) does (m+1)^2 per m x m
     output block and channel pair, padded blocks included, instead of 4 m^2. Reads the
-    parameters' shapes only (`jax.eval_shape`): initialising the CNN op by op took seconds."""
+    parameters' shapes only (`jax.eval_shape`): initialising the CNN op by op takes seconds."""
     params = jax.eval_shape(ActorCritic(cfg, num_actions, len(obs_shape)).init,
                             jax.random.PRNGKey(0), jnp.zeros((1, *obs_shape), jnp.uint8))
     convs = 0  # one tower's

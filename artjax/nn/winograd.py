@@ -14,7 +14,7 @@ Why here: in the authors' 32-64-128 CNN the last convolution (7x7x64 -> 6x6x128)
 about 70% of the network's arithmetic and the second (8x8x32 -> 7x7x64) most of the rest,
 and PPO's update runs them forward and backward 128 times an update. The backward pass
 is written by hand (`jax.custom_vjp`) because autodiff through the overlapping strided
-tiles produced scatter-like pads that ran several times slower than the forward pass:
+tiles produces scatter-like pads that run several times slower than the forward pass:
 here the kernel's gradient is a product in the transformed domain (the saved input tiles
 against the output gradient carried in by the output transform's adjoint) and the
 input's gradient is the input transform's adjoint applied to the products' other
@@ -30,10 +30,7 @@ factor per tile (9, 9, 215 and 391).
 `tile_for` picks the tile with the fewest products for a shape: m = 6 for the authors'
 7x7 input, one tile and 49 products per channel pair instead of four tiles of 16 (1.31x
 fewer), and no overlapping tiles to fold back in the backward pass; m = 7 for their 8x8
-input, one tile of 64 instead of nine of 16. Whole PPO updates of the authors' CNN with
-m = 6 against m = 3 (session 17, one core each, side by side): 1.25x faster at 3 seeds
-vmapped, within 2% at one seed; the 8x8 layer by m = 7 instead of im2col (session 19):
-1.11x at 3 seeds, 1.01x at one (benchmarks/RESULTS.md).
+input, one tile of 64 instead of nine of 16 (benchmarks/RESULTS.md, "PPO").
 """
 
 from __future__ import annotations
@@ -111,9 +108,8 @@ def _pass(coefs: np.ndarray, x: jax.Array, axis: int) -> jax.Array:
     """One separable pass of a 2-D transform: along `axis` of `x`, output r is
     `_lincomb(coefs[r], x's slices along axis)`, stacked back at `axis`. A 2-D transform is
     two passes, each written as one array: built as n x n separately stacked entries
-    instead, XLA:CPU fused every entry's whole chain of sums into one concatenation and
-    recomputed the first pass per entry (the m = 6 output transform took 31 ms instead of
-    0.9 ms a minibatch part)."""
+    instead, XLA:CPU fuses every entry's whole chain of sums into one concatenation and
+    recomputes the first pass per entry (the m = 6 output transform over 30x slower)."""
     terms = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
     return jnp.stack([_lincomb(row, terms) for row in coefs], axis=axis)
 
@@ -124,7 +120,7 @@ def error_growth(m: int) -> float:
     sum_j |BT[p, j]|, the largest magnitude an output's products and transforms are made
     of per unit of the input's and kernel's magnitudes. 9 for m = 2 and 3, 215 for m = 6,
     391 for m = 7; the tests bound the measured error by eps x this x the magnitudes'
-    direct convolution (measured at most 0.28 of that, every tile)."""
+    direct convolution."""
     at, g, bt = _MATRICES[_tile(m, ())]
     side = (np.abs(at) @ (np.abs(g).sum(1)[:, None] * np.abs(bt))).max()
     return float(side**2)
@@ -165,11 +161,11 @@ def _input_tiles(x: jax.Array, m: int) -> jax.Array:
 
 def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
     """(2, 2, C, O) -> (n*n, C, O): G g G^T for every channel pair, as two `_pass`es (sums
-    of the (C, O) taps), not an einsum: XLA:CPU ran the einsum as a product with a (.., 2)-
-    shaped side at a few GFLOP/s, and with PPO's minibatch taken in parts
-    (`ppo.minibatch_gradient`) it runs once a part (twice: the backward pass builds the
-    swapped-channel points too). As n*n separately stacked double sums it took 0.16 ms
-    for the 64 -> 128 channel kernel at m = 6, 0.09 ms as passes (one core)."""
+    of the (C, O) taps), not an einsum: XLA:CPU runs the einsum as a product with a (.., 2)-
+    shaped side, far below its matrix-product speed, and with PPO's minibatch taken in
+    parts (`ppo.minibatch_gradient`) it runs once a part (twice: the backward pass builds
+    the swapped-channel points too). Passes are also cheaper than n*n separately stacked
+    double sums."""
     _, g, _ = _MATRICES[m]
     n = m + 1
     c, o = kernel.shape[-2:]
@@ -179,9 +175,8 @@ def _kernel_points(kernel: jax.Array, m: int) -> jax.Array:
 def _kernel_points_adjoint(du: jax.Array, m: int) -> jax.Array:
     """(n, n, C, O) -> (2, 2, C, O): G^T du G, the adjoint of `_kernel_points`, as two
     `_pass`es. Written as nested `_lincomb`s (each of the four outputs a sum over the n x n
-    points), XLA:CPU fused the whole chain into one loop that ran at 1.2 ms a minibatch part
-    for the 7x7x64 -> 6x6x128 layer, about 7% of a PPO update; two passes take a fifth of
-    that in isolation."""
+    points), XLA:CPU fuses the whole chain into one loop about 5x slower than the two
+    passes."""
     _, g, _ = _MATRICES[m]
     return _pass(g.T, _pass(g.T, du, 0), 1)
 
@@ -281,7 +276,7 @@ def _backward_blocks(m, residuals, blocks):
     dkernel = _kernel_points_adjoint(du, m)
     # u's channel axes swapped, built from the kernel's four taps swapped (C x O each)
     # rather than a transpose of u's n*n points: contracting u's minor axis, XLA:CPU
-    # copied u into that layout first, 0.35 ms a minibatch part for the 6x6x128 layer
+    # would copy u into that layout first
     u_t = _kernel_points(jnp.swapaxes(kernel, -1, -2), m)
     dv = jnp.einsum("pbo,poc->pbc", dprod, u_t).reshape(n, n, *lead, th, tw, c)
     # the input transform's adjoint: BT^T dV BT per tile, then the tiles' shared last

@@ -7,7 +7,7 @@ every env-state pytree in a train state (the student's `env_state`, and any a me
 in its state, such as ART's teacher envs), captures their emulators as numpy arrays, and
 on resume loads them into fresh emulators and points the restored state at them, so a
 resumed run continues exactly where the saved one was. Envs without host state have no
-`HostState` (`HostState.of` returns None) and their checkpoints are unchanged.
+`HostState` (`HostState.of` returns None) and their checkpoints are orbax's alone.
 
 The file format is one `.npz` per checkpoint: `paths` (the env states' pytree paths, as
 `jax.tree_util.keystr` writes them) and, for the i-th, `i.<name>` for each array of its

@@ -13,7 +13,7 @@ from benchmarks import results_section as rs
 from benchmarks import suite
 
 ROOT = Path(__file__).resolve().parents[2]
-HAND_WRITTEN = ("# Benchmark results\n\nIntro kept.\n\n## Environment stepping (issue 2)\n\n"
+HAND_WRITTEN = ("# Benchmark results\n\nIntro kept.\n\n## Environment stepping\n\n"
                 "Old analysis.\n")
 TARGETS = ("20x the torch peer", ">= 3x the torch peer", "80% of the matmul peak",
            "50x the NumPy peer", "< 10% of an ART run", "compile < 30 s", "No recompilation")
@@ -74,7 +74,7 @@ def fake_suite() -> dict:
 def check_section(text: str, parts=("env", "ppo", "art", "skiing")) -> str:
     assert text.count(rs.BEGIN) == 1 and text.count(rs.END) == 1
     section = text.split(rs.BEGIN, 1)[1].split(rs.END, 1)[0]
-    assert "Machine: " in section and "### Issue 9 targets" in section
+    assert "Machine: " in section and "### Speed targets" in section
     titles = {"env": "### Environment stepping", "ppo": "### PPO against the torch peer",
               "art": "### The ART pipeline", "skiing": "### Skiing"}
     for p in parts:
@@ -94,14 +94,14 @@ def check_section(text: str, parts=("env", "ppo", "art", "skiing")) -> str:
 def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     section = rs.render(fake_suite())
     once = rs.update(HAND_WRITTEN, section)
-    assert once.index(rs.BEGIN) < once.index("## Environment stepping (issue 2)")
+    assert once.index(rs.BEGIN) < once.index("## Environment stepping")
     assert once.startswith("# Benchmark results\n\nIntro kept.\n\n")
     assert "Old analysis." in once
     body = check_section(once)
     for target in TARGETS:
         assert target in body
     # 10x < 20x; 12.00x is the best 5-seed row; the fitting share holds.
-    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    targets = body.split("### Speed targets", 1)[1].split("###", 1)[0]
     assert "12.00x" in targets
     assert "compact network, 5 seeds: >= 20x the torch peer | 12.00x" in targets
     assert targets.count("**no**") == 3 and targets.count("**yes**") == 4
@@ -114,7 +114,7 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert "| `objects` MLP 64x64 (compact) | torch (torch 2.13.0+cpu) | 1 |" in body
     loaded = fake_suite()
     loaded["machine"]["load_average_start"] = 3.0
-    busy = rs.render(loaded).split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    busy = rs.render(loaded).split("### Speed targets", 1)[1].split("###", 1)[0]
     assert busy.count("not judged (machine loaded") == 4 and busy.count("**yes**") == 3
     quick = check_section(rs.update(HAND_WRITTEN, rs.render({**fake_suite(), "quick": True})))
     assert "**yes**" not in quick and "**no**" not in quick and "n/a (--quick)" in quick
@@ -150,7 +150,7 @@ def test_env_target_is_judged_on_the_pinned_run_against_its_own_peer():
          "processes": 2, "steps_per_s": 2e5, "first_update_s": 5.0,
          "fraction_of_matmul_peak": 0.4, "ratio_vs_torch": 14.0, "peak_rss_mb": 700})
     body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
-    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    targets = body.split("### Speed targets", 1)[1].split("###", 1)[0]
     # 1.2M / 40k (the pinned run's own peer), not 1.0M / 50k; the sharded row vs its peer.
     assert "30.0x at 1,024 envs, pinned to one core, as the peer" in targets
     assert "with the envs over 2 devices, 2 cores: 30.0x" in targets
@@ -182,7 +182,7 @@ def test_lockstep_medians_decide_the_ppo_targets():
         _lockstep("authors_cnn", 5, [1.8, 2.2, 1.9], [0.79, 0.85, 0.81]),
     ]
     body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
-    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    targets = body.split("### Speed targets", 1)[1].split("###", 1)[0]
     assert ("compact network, 5 seeds: >= 20x the torch peer | 21.00x (lockstep median of 3 "
             "rounds, jax, 2 pinned processes, 5 seed(s); rounds 19.00-25.00x) | **yes**") in targets
     assert ">= 3x the torch peer | 1.90x (lockstep median of 3 rounds" in targets
@@ -196,15 +196,15 @@ def test_lockstep_medians_decide_the_ppo_targets():
     cnn["median"]["matmul_peak_max"] = 2.0e11
     cnn["jax"].update(flops_forward=6.8e6, flops_forward_executed=4.2e6, flops_per_step_factor=13)
     body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
-    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    targets = body.split("### Speed targets", 1)[1].split("###", 1)[0]
     assert (">= 80% of the matmul peak | 66.3% (nominal FLOPs, the lower of: the median of each "
             "round's share of its own peak reading, 81.0%, and the median rate over the run's "
             "highest reading, 66.3%") in targets
     assert targets.count("**no**") == 2
-    # the issue's targets are at 5 seeds: a run read at 2 (sessions 15-17) is shown, not judged
+    # the targets are at 5 seeds: a run read at 2 is shown, not judged
     cnn["seeds"] = 2
     body = check_section(rs.update(HAND_WRITTEN, rs.render(s)))
-    targets = body.split("### Issue 9 targets", 1)[1].split("###", 1)[0]
+    targets = body.split("### Speed targets", 1)[1].split("###", 1)[0]
     assert ("5 seeds: >= 3x the torch peer | 1.90x (lockstep median of 3 rounds, jax, 2 pinned "
             "processes, 2 seed(s); rounds 1.80-2.20x) | not judged (read at 2 seeds, not 5) |"
             ) in targets
@@ -342,9 +342,9 @@ def test_quick_suite_writes_json_and_a_well_formed_section(tmp_path):
 
 
 def test_the_winograd_text_follows_the_rows_tile():
-    """Rows from before F(6x6, 2x2) carry no tile and ran F(3x3, 2x2) on the 7x7x64 layer;
-    rows from before session 19 name only that layer's tile; newer rows list their
-    Winograd layers, as the benchmark records them for the current network."""
+    """Rows with no tile ran F(3x3, 2x2) on the 7x7x64 layer; rows with `winograd_tile`
+    name only that layer's tile; rows with `winograd_layers` list every Winograd layer, as
+    the benchmark records them for the current network."""
     old = {"rows": [{"impl": "jax", "network": "authors_cnn"}]}
     mid = {"rows": [{"impl": "torch", "network": "authors_cnn"},
                     {"impl": "jax", "network": "authors_cnn", "winograd_tile": 6}]}

@@ -1,5 +1,7 @@
 """Networks: the compact object encoding, masking, FLOP counts."""
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -221,6 +223,35 @@ def test_conv_algorithms_give_the_same_network():
     assert conv_algorithm(auto, (256, 16, 16, 64)) == "winograd"  # 5 x 5 tiles of m = 3
     assert conv_algorithm(auto, (256, 12, 12, 64)) == "im2col"  # 11x11: padded m = 6 tiles
     assert conv_algorithm(auto, (256, 5, 5, 64)) == "im2col"  # m = 2: never measured faster
+
+
+def test_auto_takes_xla_convolutions_off_the_cpu(monkeypatch):
+    """Off the CPU, `auto` builds the towers from flax's own `nn.Conv` and `nn.max_pool`
+    (no CPU kernels), with the same parameters and the same values (float32 rounding) as
+    the CPU kernels; an algorithm named explicitly is kept on any backend."""
+    from artjax.nn import conv
+    from artjax.nn.networks import ActorCritic
+
+    obs = jax.random.randint(jax.random.PRNGKey(1), (4, 17, 17, 3), 0, 11).astype(jnp.uint8)
+    for kind in ("authors_cnn", "cnn"):
+        cfg = C.NetworkConfig(kind=kind, hidden=(16,), conv_algorithm="auto")
+        cpu = ActorCritic(cfg, 7)
+        params = jax.jit(cpu.init)(jax.random.PRNGKey(0), obs[:1])
+        ref = jax.jit(cpu.apply)(params, obs)
+        monkeypatch.setattr(conv.jax, "default_backend", lambda: "gpu")
+        assert conv.conv_algorithm(cfg, (4, 8, 8, 32)) == conv.XLA
+        assert conv.conv_algorithm(replace(cfg, conv_algorithm="winograd"),
+                                   (4, 8, 8, 32)) == "winograd"
+        assert {layer["algorithm"] for layer in conv.conv_layers(cfg, (17, 17, 3))} == {conv.XLA}
+        gpu = ActorCritic(cfg, 7)
+        shapes = jax.eval_shape(gpu.init, jax.random.PRNGKey(0), obs[:1])
+        assert jax.tree.map(jnp.shape, shapes) == jax.tree.map(jnp.shape, params)
+        jaxpr = str(jax.make_jaxpr(gpu.apply)(params, obs))
+        assert "conv_general_dilated" in jaxpr and "custom_vjp" not in jaxpr
+        out = jax.jit(gpu.apply)(params, obs)
+        monkeypatch.undo()
+        for x, y in zip(jax.tree.leaves(out), jax.tree.leaves(ref), strict=True):
+            assert float(jnp.abs(x - y).max()) <= 1e-5 * float(jnp.abs(y).max()), kind
 
 
 def test_block_dense_is_dense_on_the_flattened_blocks():

@@ -31,9 +31,9 @@ def test_transforms_are_an_exact_minimal_filtering(m):
 
 
 def test_toom_cook_gives_the_tables_the_layers_were_checked_with():
-    """`toom_cook` from the points gives, entry for entry, the matrices written out by
-    hand before it (F(2x2), F(3x3) and F(6x6) as used since sessions 12 and 17), and
-    F(7x7)'s with the points +-2 added: every input and output transform entry dyadic."""
+    """`toom_cook` from the points gives, entry for entry, the hand-written matrices of
+    F(2x2), F(3x3) and F(6x6) (the tables the layers were checked with), and F(7x7)'s
+    with the points +-2 added: every input and output transform entry dyadic."""
     tables = {
         2: ([[1, 1, 0], [0, -1, 1]], [[1, 0], [-1, 1], [0, 1]],
             [[1, 1, 0], [0, 1, 0], [0, 1, 1]]),
@@ -62,10 +62,8 @@ def test_toom_cook_gives_the_tables_the_layers_were_checked_with():
 def rounding_bound(m, scale):
     """A first-order bound on the float32 rounding of F(m x m, 2 x 2): eps x the
     transforms' growth (`winograd.error_growth`, 9 for m = 2 and 3, 215 for m = 6,
-    391 for m = 7) x the
-    largest |x| * |k| sum a result is made of (the direct convolution of the magnitudes).
-    Measured over 60 random cases per tile (session 17): at most 0.28 of it, every tile,
-    values and both gradients."""
+    391 for m = 7) x the largest |x| * |k| sum a result is made of (the direct
+    convolution of the magnitudes)."""
     return np.finfo(np.float32).eps * winograd.error_growth(m) * float(jnp.max(scale))
 
 
@@ -84,7 +82,7 @@ def test_values_and_gradients_equal_the_direct_convolution(m, shape):
     kernel = jax.random.normal(k2, (2, 2, shape[-1], 6))
     cot = jax.random.normal(k3, (*shape[:-3], shape[-3] - 1, shape[-2] - 1, 6))
 
-    @jax.jit  # one program per case: op by op, the references took 3x as long to dispatch
+    @jax.jit  # one program per case: op by op, the references take 3x as long to dispatch
     def compare(x, kernel, cot):
         ours = lambda x, k: winograd.conv2x2(x, k, m)  # noqa: E731
         ax, ak = jnp.abs(x), jnp.abs(kernel)

@@ -55,4 +55,4 @@ def test_reproduce_plans_each_run_at_the_steps_it_takes(tmp_path):
         base = scales.base_config(scale, env, tmp_path / env)
         assert run.member_steps == base.seeds * base.run_steps
         uneven += base.run_steps != base.total_steps
-    assert uneven  # the case that the plan used to get wrong
+    assert uneven  # at least one run whose total steps are not whole chunks

@@ -183,9 +183,9 @@ def test_training_through_the_pipelined_rollout_is_deterministic(tmp_path):
 def test_ctrl_c_inside_the_emulators_callback_still_saves(tmp_path, monkeypatch, uninterrupted,
                                                           sigint_raises):
     # A Ctrl-C in the middle of a chunk (here from inside the emulators' callback, during
-    # the first chunk) used to throw the chunk away, or surface as a JaxRuntimeError where
-    # the callback runs on the main thread; the runner now stops when the chunk ends and
-    # saves it. (Without the change: no checkpoint at all here.)
+    # the first chunk) stops the run when the chunk ends, with that chunk saved: it is
+    # neither thrown away nor surfaced as a JaxRuntimeError where the callback runs on
+    # the main thread.
     import os
     import signal
 
