@@ -77,8 +77,12 @@ def _train_config(args) -> C.RunConfig:
     flags = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg:") and v is not None}
     env = flags.get("env") or (C.load(args.config).env if args.config else "navigation")
     cfg = presets.preset(env) if env in presets.PRESET_ENVS else C.RunConfig(env=env)
-    if args.config:
-        cfg = C.override(cfg, _flatten(C.to_dict(C.load(args.config))))
+    from_file = _flatten(C.to_dict(C.load(args.config))) if args.config else {}
+    # a named recipe sits between the preset and the file and flags, which may refine it
+    recipe = flags.get("reward_model.recipe") or from_file.get("reward_model.recipe", "")
+    cfg = presets.with_recipe(replace(cfg, env=env), recipe)
+    if from_file:
+        cfg = C.override(cfg, from_file)
     cfg = C.override(cfg, flags)
     if cfg.sweep_tasks and "task" not in flags and cfg.task not in cfg.sweep_tasks:
         cfg = replace(cfg, task=cfg.sweep_tasks[0])  # --sweep-tasks alone names the tasks

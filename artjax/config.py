@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import envs
+from artjax import authors_files
 
 METHODS = ("no_advice", "random", "non_adaptive", "ideal", "art", "art_joint", "finetune",
            "kickstarting", "distill_reward", "iaa")
@@ -31,6 +32,10 @@ CONV_ALGORITHMS = ("auto", "im2col", "winograd")
 DECAYS = ("adr", "ads")
 COINS = ("env", "batch")
 LOG_PROBS = ("student", "sampled", "mixture", "teacher")
+# The reward models' options (`RewardModelConfig`; `artjax.reward_model` implements them).
+ROUNDINGS = ("none", "round")
+ERROR_TARGETS = ("r_minus_m", "m_minus_r")
+RECIPES = ("", "authors")
 
 
 class ConfigError(ValueError):
@@ -136,21 +141,44 @@ class AdviceConfig:
 
 
 @dataclass(frozen=True)
+class LossWeights:
+    """Extra per-sample weights of a reward model's squared error, on top of 1 (and of
+    `nonzero_weight`): `wrong` where round(prediction) != round(target), `over` where
+    round(prediction) > round(target) (a rounded false positive costs 1 + wrong + over),
+    `positive` where the target is > 0. All 0: plain weighted MSE. The authors' USAR M used
+    wrong 10, over 15; their E (fit to M - r) wrong 10, over 10, positive 10."""
+
+    wrong: float = 0.0
+    over: float = 0.0
+    positive: float = 0.0
+
+
+@dataclass(frozen=True)
 class RewardModelConfig:
     """The reward model M (eq. 2) and the error model E (eq. 3): MLPs on the observation
     (encoded as the policy network's `network.kind` encodes it) and the one-hot action.
 
     Fitting is Adam minibatch regression for `epochs` passes over the data, `holdout` of it
-    kept aside for the reported held-out loss. `nonzero_weight` multiplies the squared error
-    of samples with a non-zero target (sparse rewards: the authors up-weighted them; 1 = plain
-    MSE). `teacher_steps` is omega, the teacher's own steps collected in its task for D_T;
-    `buffer_size` the student samples kept for D_S (a ring buffer on the device).
-    `rounding` "round" rounds M + E to the nearest integer and `binarize` fits both models
-    to 1[r > 0] instead of r, as the authors did in USAR (together they turn M + E into an
-    event indicator, which leaves no small spurious reward for the teacher to farm; rounding
-    alone would round USAR's decayed rubble reward, < 0.5, to 0). `scale_targets` fits in
-    units of the targets' RMS (for rewards in the thousands, as Pacman's; the model still
-    predicts in the original units).
+    kept aside for the reported held-out loss (E: `e_epochs` and `e_lr` where set).
+    `nonzero_weight` multiplies the squared error of samples with a non-zero reward (1 =
+    plain MSE); `m_loss` and `e_loss` add the authors' rounding-aware weights
+    (`LossWeights`). `teacher_steps` is omega, the teacher's own steps collected in its task
+    for D_T; `buffer_size` the student samples kept for D_S (a ring buffer on the device).
+    `rounding` "round" rounds the adapted reward to the nearest integer and `binarize` fits
+    M (and E's targets) to 1[r > 0] instead of r, as the authors did in USAR (together they
+    turn the adapted reward into an event indicator, leaving no small spurious reward for
+    the teacher to farm; rounding alone rounds USAR's decayed rubble reward, < 0.5, to 0).
+    `scale_targets` fits in units of the targets' RMS (for rewards in the thousands, as
+    Pacman's; the model still predicts in the original units).
+    `error_target` "r_minus_m": E is fit to r - M and the teacher's reward is M + E (eq. 3
+    and 4); "m_minus_r": E is fit to M - r and the reward is M - E (the authors' code; the
+    same reward unless the heads are `nonnegative` or `e_loss` is asymmetric).
+    `nonnegative` puts a ReLU on both models' outputs (the authors' Pacman: M >= 0, E >= 0).
+    `pretrained` names one of the authors' shipped reward models as M (`authors_models`),
+    used as shipped instead of fit on D_T. `refit_m` refits M on D_T + D_S after each E
+    fit (the authors' USAR: E then lags M by one adaptation), for `refit_epochs` at
+    `refit_lr`. `recipe` "authors" records that the env's authors' recipe
+    (`presets.with_recipe`) set these fields.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -165,6 +193,17 @@ class RewardModelConfig:
     rounding: str = "none"
     binarize: bool = False
     scale_targets: bool = False
+    m_loss: LossWeights = field(default_factory=LossWeights)
+    e_loss: LossWeights = field(default_factory=LossWeights)
+    e_epochs: int = 0  # 0: `epochs`
+    e_lr: float = 0.0  # 0: `lr`
+    error_target: str = "r_minus_m"
+    nonnegative: bool = False
+    pretrained: str = ""
+    refit_m: bool = False
+    refit_epochs: int = 100
+    refit_lr: float = 1e-5
+    recipe: str = ""
 
 
 @dataclass(frozen=True)
@@ -178,6 +217,16 @@ class AdaptConfig:
     every: int = 4_000
     iterations: int = 500
     teacher_ppo: PPOConfig = field(default_factory=PPOConfig)
+    # The teacher's episodes in its adaptation PPO end at this many steps (0: the task's
+    # own limit); the authors' teachers adapted with their own limit (USAR 250, nav 90).
+    time_limit: int = 0
+    # Diagnostics of every adaptation (evaluation only, never seen by the teacher): the
+    # teacher before and after it on the student's true reward over `eval_episodes`
+    # episodes (one per env, each at most `eval_length` steps; 0: the task's limit), its
+    # drift from the original teacher and the spurious part of its adapted reward. 0
+    # episodes: no diagnostics.
+    eval_episodes: int = 32
+    eval_length: int = 0
 
 
 @dataclass(frozen=True)
@@ -337,6 +386,7 @@ def validate(cfg: RunConfig) -> RunConfig:
             f"{', '.join(tasks)}"
         )
     _validate_advice(cfg.advice)
+    _validate_teachers(cfg)
     _validate_reward_model(cfg)
     _validate_adapt(cfg)
     _validate_baselines(cfg)
@@ -426,16 +476,54 @@ def _validate_ppo(p: PPOConfig, prefix: str) -> None:
         )
 
 
+def _validate_teachers(cfg: RunConfig) -> None:
+    """An `authors:NAME` teacher names a shipped policy of this env."""
+    for name in ("teacher", "ideal_teacher"):
+        value = getattr(cfg, name)
+        if not value.startswith(authors_files.PREFIX):
+            continue
+        policy = value[len(authors_files.PREFIX):]
+        known = [n for n in authors_files.names(authors_files.TEACHERS)
+                 if n in authors_files.TEACHER_TASKS]
+        if policy not in known:
+            raise ConfigError(f"{name}: no shipped policy {policy!r} in "
+                              f"{authors_files.default_dir(authors_files.TEACHERS)} (known: "
+                              f"{', '.join(known) or 'none'}; set "
+                              f"{authors_files.ENV_VARS[authors_files.TEACHERS]})")
+        spec, _ = authors_files.load(policy, authors_files.TEACHERS)
+        if spec["env"] != cfg.env:
+            raise ConfigError(f"{name}: {policy!r} is a {spec['env']} policy, not {cfg.env}'s")
+    if cfg.reward_model.pretrained:
+        known = authors_files.names(authors_files.REWARD_MODELS)
+        if cfg.reward_model.pretrained not in known:
+            raise ConfigError(f"reward_model.pretrained: no shipped reward model "
+                              f"{cfg.reward_model.pretrained!r} (known: "
+                              f"{', '.join(known) or 'none'}; set "
+                              f"{authors_files.ENV_VARS[authors_files.REWARD_MODELS]})")
+
+
 def _validate_reward_model(cfg: RunConfig) -> None:
     r = cfg.reward_model
     for name in ("lr", "epochs", "minibatch_size", "nonzero_weight", "teacher_steps",
-                 "buffer_size"):
+                 "buffer_size", "refit_epochs", "refit_lr"):
         if getattr(r, name) <= 0:
             raise ConfigError(f"reward_model.{name}: must be positive, got {getattr(r, name)}")
+    for name in ("e_epochs", "e_lr"):
+        if getattr(r, name) < 0:
+            raise ConfigError(f"reward_model.{name}: must be >= 0 (0: the M value), got "
+                              f"{getattr(r, name)}")
+    for which in ("m_loss", "e_loss"):
+        for f in fields(LossWeights):
+            v = getattr(getattr(r, which), f.name)
+            if not v >= 0:
+                raise ConfigError(f"reward_model.{which}.{f.name}: a weight >= 0, got {v}")
     if not 0.0 <= r.holdout < 1.0:
         raise ConfigError(f"reward_model.holdout: a fraction in [0, 1), got {r.holdout}")
-    if r.rounding not in ("none", "round"):
-        raise ConfigError(f"reward_model.rounding: use 'none' or 'round', got {r.rounding!r}")
+    for name, allowed in (("rounding", ROUNDINGS), ("error_target", ERROR_TARGETS),
+                          ("recipe", RECIPES)):
+        if getattr(r, name) not in allowed:
+            raise ConfigError(f"reward_model.{name}: use one of "
+                              f"{', '.join(repr(a) for a in allowed)}, got {getattr(r, name)!r}")
     if r.network not in ("objects", "mlp"):
         raise ConfigError(
             f"reward_model.network: the observation encoding, 'objects' or 'mlp', got {r.network!r}"
@@ -456,6 +544,11 @@ def _validate_adapt(cfg: RunConfig) -> None:
     for name in ("window", "every", "iterations"):
         if getattr(a, name) <= 0:
             raise ConfigError(f"adapt.{name}: must be positive, got {getattr(a, name)}")
+    for name, zero in (("time_limit", "the task's limit"), ("eval_episodes", "off"),
+                       ("eval_length", "the task's limit")):
+        if getattr(a, name) < 0:
+            raise ConfigError(f"adapt.{name}: must be >= 0 (0: {zero}), got "
+                              f"{getattr(a, name)}")
     _validate_ppo(a.teacher_ppo, "adapt.teacher_ppo.")
 
 

@@ -18,6 +18,7 @@ from artjax.config import (
     PPOConfig,
     RewardModelConfig,
     RunConfig,
+    override,
 )
 
 PRESET_ENVS = ("navigation", "usar", "usar10", "pacman", "skiing")
@@ -131,3 +132,51 @@ def preset(env: str) -> RunConfig:
     if env not in presets:
         raise ConfigError(f"env: no preset for {env!r}; presets exist for {', '.join(presets)}")
     return presets[env]
+
+
+# The authors' reward-model recipe per env (SPEC.md, "How the authors' code actually adapts
+# the teacher"), as dotted overrides. The gridworlds follow their USAR code: binarised
+# targets, the rounding-aware weighted loss (M: +10 wrong, +15 over; E, fit to M - r: +10
+# wrong, +10 over, +10 where M - r > 0), the teacher's reward round(M - E), M refit on
+# D_T + D_S after each E (100 epochs at 1e-5), M 1000 epochs at 2.5e-4 and E 100 at 1e-4 in
+# batches of 4096, and the teacher's own episode limit in adaptation (USAR 250,
+# navigation 90). Pacman: ReLU'd heads (M >= 0, E >= 0, reward M - E), plain MSE on
+# unscaled rewards, M 300 epochs at 1e-3 on the whole D_T.
+_GRID_RECIPE = {
+    "reward_model.binarize": True, "reward_model.rounding": "round",
+    "reward_model.error_target": "m_minus_r",
+    "reward_model.m_loss.wrong": 10.0, "reward_model.m_loss.over": 15.0,
+    "reward_model.e_loss.wrong": 10.0, "reward_model.e_loss.over": 10.0,
+    "reward_model.e_loss.positive": 10.0,
+    "reward_model.epochs": 1000, "reward_model.lr": 2.5e-4,
+    "reward_model.e_epochs": 100, "reward_model.e_lr": 1e-4,
+    "reward_model.minibatch_size": 4096,
+    "reward_model.refit_m": True, "reward_model.refit_epochs": 100,
+    "reward_model.refit_lr": 1e-5,
+}
+RECIPES = {
+    "authors": {
+        "usar": {**_GRID_RECIPE, "adapt.time_limit": 250},
+        "usar10": {**_GRID_RECIPE, "adapt.time_limit": 250},
+        "navigation": {**_GRID_RECIPE, "adapt.time_limit": 90},
+        "pacman": {
+            "reward_model.nonnegative": True, "reward_model.error_target": "m_minus_r",
+            "reward_model.scale_targets": False, "reward_model.epochs": 300,
+            "reward_model.lr": 1e-3, "reward_model.minibatch_size": 65_536,
+        },
+    },
+}
+
+
+def with_recipe(cfg: RunConfig, recipe: str) -> RunConfig:
+    """`cfg` with a named reward-model recipe's values for its env (`RECIPES`), recorded in
+    `reward_model.recipe`; "" leaves it as it is."""
+    if not recipe:
+        return cfg
+    if recipe not in RECIPES:
+        raise ConfigError(f"reward_model.recipe: unknown recipe {recipe!r}; known: "
+                          f"{', '.join(RECIPES)}")
+    if cfg.env not in RECIPES[recipe]:
+        raise ConfigError(f"reward_model.recipe: no {recipe!r} recipe for {cfg.env}; it has "
+                          f"{', '.join(RECIPES[recipe])}")
+    return override(cfg, {**RECIPES[recipe][cfg.env], "reward_model.recipe": recipe})

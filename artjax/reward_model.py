@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from artjax.config import NetworkConfig, RewardModelConfig
+from artjax.config import LossWeights, NetworkConfig, RewardModelConfig
 from artjax.nn.init import dense
 from artjax.nn.networks import encode_observation
 
@@ -31,8 +31,9 @@ class RewardNet(nn.Module):
     """A scalar reward prediction from an observation and an action (M or E of the paper).
 
     The observation is encoded as the policy network encodes it (`cfg.network`), the action
-    one-hot; relu dense layers `cfg.hidden`; a linear scalar head. Variance-scaling
-    initialisers only (orthogonal init deadlocks XLA CPU under vmap, DESIGN.md).
+    one-hot; relu dense layers `cfg.hidden`; a linear scalar head, ReLU'd where
+    `cfg.nonnegative`. Variance-scaling initialisers only (orthogonal init deadlocks XLA CPU
+    under vmap, DESIGN.md).
     """
 
     cfg: RewardModelConfig
@@ -51,7 +52,8 @@ class RewardNet(nn.Module):
         x = jnp.concatenate([x, a], axis=-1)
         for h in self.cfg.hidden:
             x = nn.relu(dense(h)(x))
-        return dense(1)(x)[..., 0]
+        out = dense(1)(x)[..., 0]
+        return nn.relu(out) if self.cfg.nonnegative else out
 
 
 def scale_head(params: Any, factor: jax.Array) -> Any:
@@ -147,6 +149,15 @@ def sample_weights(targets: jax.Array, valid: jax.Array | None, nonzero_weight: 
     return w.astype(jnp.float32)
 
 
+def rounding_weights(pred: jax.Array, targets: jax.Array, w: LossWeights) -> jax.Array:
+    """The authors' extra weights (`LossWeights`): `wrong` where the rounded prediction
+    misses the rounded target, `over` where it exceeds it, `positive` where the target is
+    positive; added to the base weight of each valid sample. No gradient flows through."""
+    rp, rt = jnp.round(pred), jnp.round(targets)
+    extra = (w.wrong * (rp != rt) + w.over * (rp > rt) + w.positive * (targets > 0))
+    return jax.lax.stop_gradient(extra.astype(jnp.float32))
+
+
 def weighted_loss(pred: jax.Array, targets: jax.Array, weights: jax.Array) -> jax.Array:
     """sum(w * (pred - target)^2) / max(sum(w), 1): the weighted MSE that `fit` minimises.
 
@@ -189,6 +200,9 @@ def fit(
     cfg: RewardModelConfig,
     targets: jax.Array | None = None,
     rewards: jax.Array | None = None,
+    loss_weights: LossWeights | None = None,
+    epochs: int | None = None,
+    lr: float | None = None,
 ) -> tuple[Any, dict[str, jax.Array]]:
     """Regress `net(obs, action)` onto `targets` (default: the rewards) by Adam minibatches.
 
@@ -201,8 +215,14 @@ def fit(
 
     `rewards` (default: the targets) decides which samples count as non-zero, for the
     `nonzero_weight` and the held-out non-zero/zero split. For E pass the student's rewards:
-    its targets r - M(s, a) are almost never exactly 0, the rewards are.
+    its targets r - M(s, a) are almost never exactly 0, the rewards are. `loss_weights`
+    adds the rounding-aware weights (`rounding_weights`, in the targets' own units) to every
+    valid sample's; `epochs` and `lr` override `cfg.epochs` and `cfg.lr`.
     """
+    epochs = cfg.epochs if epochs is None else epochs
+    lr = cfg.lr if lr is None else lr
+    extra_w = loss_weights if loss_weights and any(
+        (loss_weights.wrong, loss_weights.over, loss_weights.positive)) else None
     n = samples.reward.shape[0]
     targets = samples.reward if targets is None else targets
     targets = jnp.asarray(targets, jnp.float32)
@@ -218,7 +238,7 @@ def fit(
     perm = jax.random.permutation(split_key, n)
     holdout_idx, train_idx = perm[:num_holdout], perm[num_holdout:]
 
-    opt = optax.adam(cfg.lr)
+    opt = optax.adam(lr)
     original_targets = targets
     scale = jnp.float32(1.0)
     if cfg.scale_targets:
@@ -234,6 +254,9 @@ def fit(
     def loss_fn(p, idx):
         pred = net.apply(p, samples.obs[idx], samples.action[idx])
         w = weights[idx]
+        if extra_w is not None:  # judged in the targets' own units
+            w = w + jnp.where(w > 0, rounding_weights(pred * scale, targets[idx] * scale,
+                                                      extra_w), 0.0)
         return weighted_loss(pred, targets[idx], w), w
 
     def sgd_step(carry, idx):
@@ -256,9 +279,9 @@ def fit(
         carry, (loss_sums, w_sums) = jax.lax.scan(sgd_step, carry, order)
         return carry, jnp.sum(loss_sums) / jnp.maximum(jnp.sum(w_sums), 1.0)
 
-    epoch_keys = jax.random.split(epochs_key, cfg.epochs)
+    epoch_keys = jax.random.split(epochs_key, epochs)
     (params, _), epoch_losses = jax.lax.scan(epoch, (params, opt.init(params)), epoch_keys)
-    train_loss = epoch_losses[-1] if cfg.epochs > 0 else jnp.float32(0.0)
+    train_loss = epoch_losses[-1] if epochs > 0 else jnp.float32(0.0)
     params = scale_head(params, scale)
     train_loss = train_loss * scale**2
     targets = original_targets
@@ -282,6 +305,28 @@ def fit(
     return params, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
 
 
+def scores(net, params: Any, samples: Samples, valid: jax.Array | None = None,
+           rewards: jax.Array | None = None) -> dict[str, jax.Array]:
+    """`fit`'s metrics for a model that is not fit (a pretrained M): every valid sample
+    counts as held out, and the training loss is the same MSE."""
+    valid = jnp.ones(samples.reward.shape, bool) if valid is None else valid
+    rewards = samples.reward if rewards is None else rewards
+    pred = net.apply(params, samples.obs, samples.action)
+    target = samples.reward
+    nonzero = jnp.abs(rewards) > NONZERO_EPS
+    count = jnp.sum(valid)
+    mean = jnp.sum(jnp.where(valid, target, 0.0)) / jnp.maximum(count, 1)
+    mse = _masked_mse(pred, target, valid)
+    metrics = {
+        "train_loss": mse, "holdout_loss": mse,
+        "holdout_nonzero_loss": _masked_mse(pred, target, valid & nonzero),
+        "holdout_zero_loss": _masked_mse(pred, target, valid & ~nonzero),
+        "holdout_target_var": _masked_mse(mean, target, valid),
+        "holdout_count": count, "holdout_nonzero_count": jnp.sum(valid & nonzero),
+    }
+    return {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
+
+
 # --- the adapted reward --------------------------------------------------------------------
 def adapted_reward(
     net: RewardNet,
@@ -290,8 +335,10 @@ def adapted_reward(
     obs: jax.Array,
     action: jax.Array,
     rounding: str = "none",
+    error_target: str = "r_minus_m",
 ) -> jax.Array:
-    """M'(s, a) = M(s, a) + E(s, a) (section 4, after eq. 3); M alone when `e_params` is None.
+    """M'(s, a) = M(s, a) + E(s, a) (section 4, after eq. 3; M - E where E was fit to
+    M - r, `error_target` "m_minus_r"); M alone when `e_params` is None.
 
     `rounding` "round" rounds it to the nearest integer (the authors' USAR variant, which
     snaps small prediction errors of a sparse reward to 0); "none" leaves it as predicted.
@@ -300,5 +347,6 @@ def adapted_reward(
         raise ValueError(f"rounding: use 'none' or 'round', got {rounding!r}")
     r = net.apply(m_params, obs, action)
     if e_params is not None:
-        r = r + net.apply(e_params, obs, action)
+        sign = -1.0 if error_target == "m_minus_r" else 1.0
+        r = r + sign * net.apply(e_params, obs, action)
     return jnp.round(r) if rounding == "round" else r

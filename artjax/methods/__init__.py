@@ -32,11 +32,12 @@ adapted policy (Algorithm 1).
 from __future__ import annotations
 
 from artjax.config import RunConfig
-from artjax.methods.art import ADAPT_METRICS, ART, M_METRICS, ARTJoint, ARTState
+from artjax.methods.art import ADAPT_METRICS, ART, DIAGNOSTICS, M_METRICS, ARTJoint, ARTState
 from artjax.methods.base import FixedTeacher, Method, NoAdvice, Teacher
 from artjax.methods.baselines import BASELINES
 
-__all__ = ["ADAPT_METRICS", "ART", "ARTJoint", "ARTState", "BASELINES", "FixedTeacher",
+__all__ = ["ADAPT_METRICS", "ART", "ARTJoint", "ARTState", "BASELINES", "DIAGNOSTICS",
+           "FixedTeacher",
            "M_METRICS", "Method", "NoAdvice", "Teacher", "make_method"]
 
 

@@ -16,8 +16,9 @@ import numpy as np
 from flax import struct
 
 from artjax import ppo, reward_model
-from artjax.config import RunConfig
+from artjax.config import ConfigError, RunConfig
 from artjax.methods.base import FixedTeacher, Teacher
+from artjax.nn.authors import authors_reward_model
 
 NAN = np.float32(np.nan)  # numpy: no JAX work at import (`envs.xla_flags`)
 
@@ -39,13 +40,19 @@ class ARTState:
     buffer: reward_model.Buffer
     m_metrics: dict  # M's fit on D_T (constant after init)
     e_key: jax.Array  # E's fitting key: one held-out split for all of a seed's adaptations
-    d_t: Any = None  # D_T itself, kept only by art_joint (refits on D_T and D_S together)
+    d_t: Any = None  # D_T itself, kept where M is refit on D_T and D_S (art_joint, refit_m)
 
 
+# The diagnostics of an adaptation (`ART.diagnose`), NaN where `adapt.eval_episodes` is 0.
+DIAGNOSTICS = (
+    "teacher_target_return_before", "teacher_target_return_after", "teacher_adapted_return",
+    "teacher_kl_from_start", "spurious_reward", "spurious_reward_m", "spurious_reward_e",
+    "spurious_steps",
+)
 ADAPT_METRICS = (
     "e_train_loss", "e_holdout_loss", "e_holdout_nonzero_loss", "m_on_student_loss",
     "teacher_model_return", "teacher_target_return", "teacher_kl",
-)
+) + DIAGNOSTICS
 M_METRICS = ("m_train_loss", "m_holdout_loss", "m_holdout_nonzero_loss", "m_holdout_target_var")
 
 
@@ -63,11 +70,32 @@ class ART(FixedTeacher):
         self.env = env
         self.config = config
         self.source_params = source_params
-        self.reward_net = reward_model.RewardNet(
-            config.reward_model, env.num_actions, len(env.observation_shape)
-        )
+        rm = config.reward_model
+        obs_rank = len(env.observation_shape)
+        # E's network, and M's unless M is one of the authors' shipped models
+        self.reward_net = reward_model.RewardNet(rm, env.num_actions, obs_rank)
+        self.m_net, self.m_pretrained = self.reward_net, None
+        if rm.pretrained:
+            try:
+                self.m_net, self.m_pretrained, spec = authors_reward_model(rm.pretrained,
+                                                                           obs_rank)
+            except FileNotFoundError as e:
+                raise ConfigError(f"reward_model.pretrained: {e}") from None
+            if spec["env"] != config.env:
+                raise ConfigError(f"reward_model.pretrained: {rm.pretrained!r} is the authors' "
+                                  f"{spec['env']} model, not {config.env}'s")
+        self.e_sign = -1.0 if rm.error_target == "m_minus_r" else 1.0
+        self.keeps_d_t = self.keeps_d_t or rm.refit_m
         self.teacher_cfg = config.adapt.teacher_ppo
         self.teacher_optimizer = ppo.make_optimizer(self.teacher_cfg)
+        task_params = env.task(config.task)
+        a = config.adapt
+        if (a.time_limit or (a.eval_episodes and not a.eval_length)) and not hasattr(
+                task_params, "max_steps"):
+            raise ConfigError(f"adapt.time_limit / adapt.eval_length: {config.env}'s task has "
+                              "no step limit to change or read; set adapt.eval_length")
+        self.eval_length = a.eval_length or (int(task_params.max_steps)
+                                             if a.eval_episodes else 0)
 
     def teacher_logits(self, mstate: ARTState, obs, mask):
         logits, _ = self.teacher.network.apply(mstate.params, obs, mask)
@@ -106,12 +134,18 @@ class ART(FixedTeacher):
             obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
             reward=self._targets(traj.reward.reshape(-1)),
         )
-        m_params = reward_model.init_params(self.reward_net, k_m, d_t.obs[:1])
-        m_params, m_metrics = reward_model.fit(self.reward_net, m_params, d_t, None, k_fit, rm)
-        # E starts at exactly 0 (a zero output layer): before its first fit, M + E = M.
+        if self.m_pretrained is not None:  # the authors' M as shipped, scored on D_T
+            m_params = self.m_pretrained
+            m_metrics = reward_model.scores(self.m_net, m_params, d_t)
+        else:
+            m_params = reward_model.init_params(self.m_net, k_m, d_t.obs[:1])
+            m_params, m_metrics = reward_model.fit(self.m_net, m_params, d_t, None, k_fit, rm,
+                                                   loss_weights=rm.m_loss)
+        # E starts at exactly 0 (a zero output layer): before its first fit, M + E = M. A
+        # ReLU'd E starts just above 0 instead, where its gradient is not 0.
         e_params = reward_model.scale_head(
-            reward_model.init_params(self.reward_net, k_e, d_t.obs[:1]), 0.0
-        )
+            reward_model.init_params(self.reward_net, k_e, d_t.obs[:1]),
+            0.01 if rm.nonnegative else 0.0)
         obs, st, mask = reset(k_env, env_params, n)
         buffer = reward_model.buffer_init(rm.buffer_size, env.observation_shape, obs.dtype)
         return ARTState(
@@ -139,13 +173,18 @@ class ART(FixedTeacher):
         return reward
 
     def error(self, mstate: ARTState, obs, action):
-        """E(s, a), the learned correction of M toward the student's reward (eq. 3)."""
-        return self.reward_net.apply(mstate.e_params, obs, action)
+        """The learned correction of M toward the student's reward as added to M: E(s, a)
+        (eq. 3), or -E(s, a) where E was fit to M - r (`error_target` "m_minus_r")."""
+        return self.e_sign * self.reward_net.apply(mstate.e_params, obs, action)
+
+    def model(self, mstate: ARTState, obs, action):
+        """M(s, a), the teacher's model of its own reward."""
+        return self.m_net.apply(mstate.m_params, obs, action)
 
     def adapted_reward(self, mstate: ARTState, obs, action):
-        """M(s, a) + E(s, a) (rounded where `reward_model.rounding` says): the reward the
-        teacher adapts to (eq. 4)."""
-        r = self.reward_net.apply(mstate.m_params, obs, action) + self.error(mstate, obs, action)
+        """M(s, a) + E(s, a) (M - E for `error_target` "m_minus_r"; rounded where
+        `reward_model.rounding` says): the reward the teacher adapts to (eq. 4)."""
+        r = self.model(mstate, obs, action) + self.error(mstate, obs, action)
         return jnp.round(r) if self.config.reward_model.rounding == "round" else r
 
     def reward_fn(self, mstate: ARTState):
@@ -159,38 +198,124 @@ class ART(FixedTeacher):
 
     def adapt(self, mstate: ARTState, key, env_params):
         """Fit the reward models on the student's data, then TTI teacher PPO iterations in
-        the real dynamics with the adapted reward (eq. 4)."""
+        the real dynamics with the adapted reward (eq. 4); the diagnostics (`diagnose`)
+        from `key`, which nothing else uses."""
+        k_before, k_after = jax.random.split(key)
+        before = self.diagnose(mstate, mstate.params, env_params, k_before)
         mstate, fit_metrics = self.fit_reward(mstate)
         mstate, ppo_metrics = self._teacher_ppo(mstate, env_params)
-        return mstate, {**fit_metrics, **ppo_metrics}
+        after = self.diagnose(mstate, mstate.params, env_params, k_after)
+        diagnostics = {f"teacher_target_return_{when}": d["true_return"]
+                       for when, d in (("before", before), ("after", after))}
+        diagnostics.update({k: after[k] for k in DIAGNOSTICS if k in after})
+        return mstate, {**fit_metrics, **ppo_metrics, **diagnostics}
+
+    def diagnose(self, mstate: ARTState, params, env_params, key) -> dict:
+        """The teacher `params` on the student's task, one episode in each of
+        `adapt.eval_episodes` fresh envs (each env's first episode, at most `eval_length`
+        steps): its mean return under the true reward (`true_return`) and under the adapted
+        reward of `mstate` (`teacher_adapted_return`), the mean KL of its policy from the
+        original teacher's on the states it visits (`teacher_kl_from_start`), and per
+        episode the adapted reward summed over the steps whose true reward is 0
+        (`spurious_reward`; M's and E's parts `spurious_reward_m`, `spurious_reward_e`,
+        before any rounding) and the count of those steps where it is not 0
+        (`spurious_steps`). NaN without episodes. Evaluation only: nothing trains on it."""
+        n = self.config.adapt.eval_episodes
+        if n == 0:
+            return {"true_return": NAN, **{k: NAN for k in DIAGNOSTICS}}
+        k_reset, k_roll = jax.random.split(key)
+        obs, st = jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_reset, n),
+                                                               env_params)
+        mask = jax.vmap(self.env.action_mask, in_axes=(0, None))(st, env_params)
+        _, traj = ppo.rollout(self.env, env_params, self._teacher_policy(params), None, st,
+                              obs, mask, k_roll, self.eval_length)
+        done = traj.episode_done
+        first = (jnp.cumsum(done, axis=0) - done) == 0  # (T, n): each env's first episode
+        ended = done.any(axis=0)
+        count = jnp.maximum(ended.sum(), 1)
+
+        def per_episode(x):  # mean over the ended first episodes of the sum of x over steps
+            total = jnp.sum(jnp.where(first, x, 0.0), axis=0)
+            return jnp.where(ended.any(), jnp.sum(jnp.where(ended, total, 0.0)) / count, NAN)
+
+        m = self.model(mstate, traj.obs, traj.action)
+        e = self.error(mstate, traj.obs, traj.action)
+        adapted = self.adapted_reward(mstate, traj.obs, traj.action)
+        zero = jnp.abs(traj.reward) <= reward_model.NONZERO_EPS
+        orig = jax.nn.log_softmax(self.teacher.network.apply(self.teacher.params, traj.obs,
+                                                            traj.mask)[0])
+        new = jax.nn.log_softmax(traj.logits)
+        kl = jnp.sum(jnp.exp(new) * (new - orig), axis=-1)
+        visited = first & ended[None]
+        return {
+            "true_return": per_episode(traj.reward),
+            "teacher_adapted_return": per_episode(adapted),
+            "teacher_kl_from_start": jnp.where(
+                visited.any(), jnp.sum(jnp.where(visited, kl, 0.0)) /
+                jnp.maximum(visited.sum(), 1), NAN),
+            "spurious_reward": per_episode(jnp.where(zero, adapted, 0.0)),
+            "spurious_reward_m": per_episode(jnp.where(zero, m, 0.0)),
+            "spurious_reward_e": per_episode(jnp.where(zero, e, 0.0)),
+            "spurious_steps": per_episode(
+                (zero & (jnp.abs(adapted) > reward_model.NONZERO_EPS)).astype(jnp.float32)),
+        }
 
     def fit_reward(self, mstate: ARTState):
-        """ART: fit E on D_S to r - M(s, a) (eq. 3); M stays the source model."""
+        """ART: fit E on D_S to r - M(s, a) (eq. 3; M - r for `error_target` "m_minus_r");
+        M stays the source model unless `refit_m` refits it on D_T + D_S afterwards."""
         rm = self.config.reward_model
         data = reward_model.buffer_samples(mstate.buffer)
         data = data._replace(reward=self._targets(data.reward))
         valid = reward_model.buffer_valid(mstate.buffer)
-        m_pred = self.reward_net.apply(mstate.m_params, data.obs, data.action)
+        m_pred = self.model(mstate, data.obs, data.action)
         residual = data.reward - m_pred
         w = valid.astype(jnp.float32)
         m_on_student = jnp.sum(w * residual**2) / jnp.maximum(w.sum(), 1.0)
         # The same split every adaptation (a fixed per-seed key), so E's held-out samples
         # were never trained on by an earlier fit.
         e_params, e_metrics = reward_model.fit(
-            self.reward_net, mstate.e_params, data, valid, mstate.e_key, rm, targets=residual,
-            rewards=data.reward,
+            self.reward_net, mstate.e_params, data, valid, mstate.e_key, rm,
+            targets=self.e_sign * residual, rewards=data.reward, loss_weights=rm.e_loss,
+            epochs=rm.e_epochs or None, lr=rm.e_lr or None,
         )
-        return mstate.replace(e_params=e_params), {
+        mstate = mstate.replace(e_params=e_params)
+        if rm.refit_m:
+            joint, joint_valid = self.joint_samples(mstate)
+            m_params, _ = reward_model.fit(
+                self.m_net, mstate.m_params, joint, joint_valid,
+                jax.random.fold_in(mstate.e_key, 1), rm, loss_weights=rm.m_loss,
+                epochs=rm.refit_epochs, lr=rm.refit_lr)
+            mstate = mstate.replace(m_params=m_params)
+        return mstate, {
             "e_train_loss": e_metrics["train_loss"],
             "e_holdout_loss": e_metrics["holdout_loss"],
             "e_holdout_nonzero_loss": e_metrics["holdout_nonzero_loss"],
             "m_on_student_loss": m_on_student,
         }
 
+    def joint_samples(self, mstate: ARTState):
+        """D_T and D_S as one dataset: `(samples, valid)` (D_S's unfilled slots invalid)."""
+        d_s = reward_model.buffer_samples(mstate.buffer)
+        d_s = d_s._replace(reward=self._targets(d_s.reward))
+        data = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]),
+                            mstate.d_t, d_s)
+        valid = jnp.concatenate([
+            jnp.ones(mstate.d_t.reward.shape, bool), reward_model.buffer_valid(mstate.buffer)
+        ])
+        return data, valid
+
+    def adaptation_params(self, env_params):
+        """The student's task as the teacher adapts in it: its episodes end at
+        `adapt.time_limit` steps where that is set (the authors' teachers' own limit)."""
+        if self.config.adapt.time_limit:
+            return env_params.replace(max_steps=jnp.int32(self.config.adapt.time_limit))
+        return env_params
+
     def _teacher_ppo(self, mstate: ARTState, env_params):
         """TTI teacher PPO iterations in the real dynamics with the reward M + E."""
         tc = self.teacher_cfg
         reward_fn = self.reward_fn(mstate)
+        env_params = self.adaptation_params(env_params)
 
         def iteration(ms: ARTState, _):
             k_roll, k_upd, k_next = jax.random.split(ms.key, 3)
@@ -238,25 +363,17 @@ class ARTJoint(ART):
     def __init__(self, env, config: RunConfig, teacher: Teacher, source_params):
         super().__init__(env, config, teacher, source_params, name="art_joint")
 
-    def joint_samples(self, mstate: ARTState):
-        """D_T and D_S as one dataset: `(samples, valid)` (D_S's unfilled slots invalid)."""
-        d_s = reward_model.buffer_samples(mstate.buffer)
-        d_s = d_s._replace(reward=self._targets(d_s.reward))
-        data = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]),
-                            mstate.d_t, d_s)
-        valid = jnp.concatenate([
-            jnp.ones(mstate.d_t.reward.shape, bool), reward_model.buffer_valid(mstate.buffer)
-        ])
-        return data, valid
+    def error(self, mstate: ARTState, obs, action):
+        return jnp.zeros(jnp.shape(action), jnp.float32)
 
     def fit_reward(self, mstate: ARTState):
         rm = self.config.reward_model
         data, valid = self.joint_samples(mstate)
-        m_params, m = reward_model.fit(self.reward_net, mstate.m_params, data, valid,
-                                       mstate.e_key, rm)
+        m_params, m = reward_model.fit(self.m_net, mstate.m_params, data, valid,
+                                       mstate.e_key, rm, loss_weights=rm.m_loss)
         d_s = reward_model.buffer_samples(mstate.buffer)
         w = reward_model.buffer_valid(mstate.buffer).astype(jnp.float32)
-        err = self._targets(d_s.reward) - self.reward_net.apply(m_params, d_s.obs, d_s.action)
+        err = self._targets(d_s.reward) - self.m_net.apply(m_params, d_s.obs, d_s.action)
         return mstate.replace(m_params=m_params), {
             "e_train_loss": m["train_loss"],
             "e_holdout_loss": m["holdout_loss"],

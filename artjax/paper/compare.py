@@ -172,6 +172,51 @@ def _art_lines(run_dir: Path, label: str = "ART") -> list[str]:
     return lines
 
 
+DIAGNOSTICS = (
+    ("teacher_target_return_before", "true target return before"),
+    ("teacher_target_return_after", "true target return after"),
+    ("teacher_adapted_return", "return under the adapted reward"),
+    ("teacher_kl_from_start", "KL from the original teacher"),
+    ("spurious_reward", "spurious reward an episode"),
+    ("spurious_reward_m", "... from M"),
+    ("spurious_reward_e", "... from E"),
+    ("spurious_steps", "steps carrying it an episode"),
+)
+
+
+def adaptation_diagnostics(run_dir: Path) -> list[dict]:
+    """Per adaptation (in order): its update and, for each diagnostic (`DIAGNOSTICS`), the
+    per-seed values with their mean and a 95% bootstrap CI over seeds."""
+    rows = curves.read_rows(run_dir)
+    updates = sorted({r["update"] for r in rows
+                      if r.get("teacher_target_return_after") is not None})
+    out = []
+    for u in updates:
+        at = sorted((r for r in rows if r["update"] == u), key=lambda r: r["seed"])
+        entry = {"update": u}
+        for key, _ in DIAGNOSTICS:
+            vals = np.array([r[key] for r in at if r.get(key) is not None], float)
+            vals = vals[np.isfinite(vals)]
+            entry[key] = curves.seed_stats(vals) if len(vals) else None
+        out.append(entry)
+    return out
+
+
+def _diagnostic_lines(run_dir: Path, label: str) -> list[str]:
+    """The adaptation diagnostics as a table: a row per adaptation, mean [95% CI]."""
+    diags = adaptation_diagnostics(run_dir)
+    if not diags:
+        return []
+    lines = ["", f"### {label}: the teacher before and after each adaptation (mean [95% CI] "
+             "over seeds; evaluation on the student's task, never seen by the teacher)", "",
+             "| update | " + " | ".join(what for _, what in DIAGNOSTICS) + " |",
+             "|---|" + "---|" * len(DIAGNOSTICS)]
+    for d in diags:
+        cells = [curves.cell(d[k]) if d[k] else "n/a" for k, _ in DIAGNOSTICS]
+        lines.append(f"| {d['update']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _timing_lines(out: Path, methods: list[str]) -> list[str]:
     lines = ["", "### Wall time (s, all seeds together; first chunk of each kind includes "
              "compilation)", "", "| method | init (ART: D_T + fit M) | student chunks | "
@@ -219,9 +264,12 @@ def report(base: C.RunConfig, methods: list[str], out: Path, episodes: int = 500
         f"{reference:.3f} (`{teacher_dir}`), source {source_return:.3f} (`{source_dir}`).",
         f"Figures: {figures}.",
     ]
+    diagnostics = {}
     for m in ("art", "art_joint"):
         if m in methods:
             extra += _art_lines(out / m, LABELS[m])
+            extra += _diagnostic_lines(out / m, LABELS[m])
+            diagnostics[m] = adaptation_diagnostics(out / m)
     extra += _timing_lines(out, methods)
     path = curves.write_results(out, methods, reference, "the ideal teacher's return",
                                 extra_markdown="\n".join(extra) + "\n", min_steps=min_steps,
@@ -229,6 +277,9 @@ def report(base: C.RunConfig, methods: list[str], out: Path, episodes: int = 500
                                     "env": base.env, "task": base.task, "seeds": base.seeds,
                                     "total_steps": base.total_steps,
                                     "teachers": {"ideal": reference,
-                                                 "source": source_return}})
+                                                 "source": source_return},
+                                    "teacher_dirs": {"ideal": teacher_dir,
+                                                     "source": source_dir},
+                                    "adaptation_diagnostics": diagnostics})
     log(f"wrote {path}, {out / (figure + '.png')}")
     return path

@@ -19,9 +19,11 @@ from pathlib import Path
 
 import jax
 
+import envs
+from artjax import authors_files, presets
 from artjax import config as C
-from artjax import presets
 from artjax.methods import Teacher
+from artjax.nn.authors import authors_policy
 from artjax.run import runner
 from artjax.run.checkpoints import Checkpoints
 from artjax.run.errors import RunError
@@ -87,7 +89,10 @@ def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None
 
 
 def load_teacher(run_dir: str | Path) -> Teacher:
-    """The policy of a finished run (its first seed) as a Teacher."""
+    """The policy of a finished run (its first seed) as a Teacher, or the authors' shipped
+    policy `authors:NAME` (its network and weights as shipped, fine-tunable)."""
+    if str(run_dir).startswith(authors_files.PREFIX):
+        return load_authors_teacher(str(run_dir)[len(authors_files.PREFIX):])
     run_dir = Path(run_dir)
     if not is_complete(run_dir):
         raise RunError(
@@ -97,6 +102,19 @@ def load_teacher(run_dir: str | Path) -> Teacher:
     cfg, trainer, _, state = runner.load_run(run_dir)  # a teacher has no teacher
     params = jax.tree.map(lambda x: x[0], state.params)
     return Teacher(network=trainer.network, params=params, task=cfg.task, run_dir=str(run_dir))
+
+
+def load_authors_teacher(name: str) -> Teacher:
+    """The authors' shipped policy `name` as a Teacher trained on its task
+    (`authors_files.TEACHER_TASKS`); RunError when its files are missing."""
+    try:
+        spec, _ = authors_files.load(name, authors_files.TEACHERS)
+    except FileNotFoundError as e:
+        raise RunError(str(e)) from None
+    env = envs.make(spec["env"])
+    network, params, _ = authors_policy(name, len(env.observation_shape))
+    return Teacher(network=network, params=params, task=authors_files.TEACHER_TASKS.get(name, ""),
+                   run_dir=authors_files.PREFIX + name)
 
 
 def resolve(cfg, log=print, train: bool = True) -> Teacher | None:

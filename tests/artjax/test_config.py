@@ -124,3 +124,28 @@ def test_every_preset_validates_and_pacman_follows_spec():
     assert (p.ppo.batch_size, p.ppo.minibatch_size, p.ppo.num_epochs, p.ppo.gae_lambda) == (
         1000, 100, 10, 0.7)
     assert p.adapt.teacher_ppo.batch_size == 5000 and p.advice.cutoff == 40_000
+
+
+def test_the_authors_recipe_sets_its_fields_and_flags_refine_it():
+    from artjax import cli
+
+    usar = presets.with_recipe(presets.preset("usar"), "authors")
+    rm = usar.reward_model
+    assert (rm.recipe, rm.binarize, rm.rounding, rm.error_target, rm.refit_m) == (
+        "authors", True, "round", "m_minus_r", True)
+    assert (rm.m_loss.wrong, rm.m_loss.over, rm.e_loss.positive) == (10.0, 15.0, 10.0)
+    assert (rm.epochs, rm.e_epochs, usar.adapt.time_limit) == (1000, 100, 250)
+    assert presets.with_recipe(presets.preset("navigation"), "authors").adapt.time_limit == 90
+    pac = presets.with_recipe(presets.preset("pacman"), "authors").reward_model
+    assert pac.nonnegative and not pac.binarize and pac.rounding == "none"
+    assert presets.with_recipe(presets.preset("usar"), "") == presets.preset("usar")
+    with pytest.raises(C.ConfigError, match="no 'authors' recipe for skiing"):
+        presets.with_recipe(presets.preset("skiing"), "authors")
+    with pytest.raises(C.ConfigError, match="unknown recipe 'mine'"):
+        presets.with_recipe(presets.preset("usar"), "mine")
+    args = cli.build_parser().parse_args(
+        ["train", "--env", "usar", "--reward-model.recipe", "authors",
+         "--reward-model.e-loss.over", "3", "--adapt.time-limit", "300"])
+    cfg = cli._train_config(args)
+    assert cfg.reward_model.binarize and cfg.reward_model.e_loss.over == 3.0
+    assert cfg.reward_model.e_loss.wrong == 10.0 and cfg.adapt.time_limit == 300

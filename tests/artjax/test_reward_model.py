@@ -336,3 +336,51 @@ def test_scaled_targets_fit_rewards_in_the_thousands():
     # scale_head multiplies the output exactly
     doubled = net.apply(scale_head(params, 2.0), test.obs, test.action)
     np.testing.assert_allclose(doubled, 2.0 * pred, rtol=1e-5, atol=1e-3)
+
+
+class _Table:
+    """A 'network' whose prediction for sample i is a parameter (action = i): a fit's
+    loss on given predictions, by hand."""
+
+    def apply(self, params, obs, action):
+        layer = params["params"]["Dense_0"]
+        return layer["kernel"][action] + layer["bias"]
+
+
+def test_the_rounding_aware_loss_equals_a_hand_computation():
+    from artjax.config import LossWeights
+    from artjax.reward_model import Samples, fit, rounding_weights
+
+    pred = jnp.array([0.2, 0.6, 1.4, -0.6])
+    target = jnp.array([0.0, 0.0, 1.0, 1.0])
+    # rounded: pred [0, 1, 1, -1] against [0, 0, 1, 1]: wrong [0, 1, 0, 1], over [0, 1, 0, 0]
+    w = LossWeights(wrong=10.0, over=15.0, positive=5.0)
+    np.testing.assert_array_equal(rounding_weights(pred, target, w), [0.0, 25.0, 5.0, 15.0])
+    weights = np.array([1.0, 26.0, 6.0, 16.0])
+    hand = np.sum(weights * (np.asarray(pred) - np.asarray(target)) ** 2) / weights.sum()
+    samples = Samples(obs=jnp.zeros((4, 1)), action=jnp.arange(4), reward=target)
+    params = {"params": {"Dense_0": {"kernel": pred, "bias": jnp.float32(0.0)}}}
+    cfg = RewardModelConfig(holdout=0.0, minibatch_size=4, epochs=1)
+    # lr 0: the parameters stay, and the epoch's loss is the loss at them
+    _, metrics = fit(_Table(), params, samples, None, jax.random.PRNGKey(0), cfg,
+                     loss_weights=w, lr=0.0)
+    np.testing.assert_allclose(metrics["train_loss"], hand, rtol=1e-6)
+    _, plain = fit(_Table(), params, samples, None, jax.random.PRNGKey(0), cfg, lr=0.0)
+    np.testing.assert_allclose(plain["train_loss"], np.mean((pred - target) ** 2), rtol=1e-6)
+
+
+def test_nonnegative_heads_and_the_authors_error_sign():
+    """ReLU'd heads predict >= 0; E fit to M - r enters the reward as M - E, rounded."""
+    cfg = RewardModelConfig(hidden=(8,), network="mlp", nonnegative=True)
+    net = RewardNet(cfg, num_actions=3, obs_rank=1)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (64, 5))
+    action = jnp.arange(64) % 3
+    m_params = init_params(net, jax.random.PRNGKey(1), obs)
+    e_params = init_params(net, jax.random.PRNGKey(2), obs)
+    m, e = net.apply(m_params, obs, action), net.apply(e_params, obs, action)
+    assert float(m.min()) >= 0 and float(e.min()) >= 0 and float(m.max()) > 0
+    got = adapted_reward(net, m_params, e_params, obs, action, rounding="round",
+                         error_target="m_minus_r")
+    np.testing.assert_allclose(got, jnp.round(m - e), atol=1e-6)
+    np.testing.assert_allclose(adapted_reward(net, m_params, e_params, obs, action), m + e,
+                               atol=1e-6)

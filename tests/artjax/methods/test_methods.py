@@ -243,3 +243,73 @@ def test_the_random_baseline_is_the_no_advice_run_trained_once(tmp_path):
     (out / "random").mkdir()
     with pytest.raises(runner.RunError, match="not a link"):
         compare.run_methods(base, ["random"], out, log=lambda s: None)
+
+
+def _flat(fn):
+    """`fn(obs, action)` for one batch axis, applied over any leading axes."""
+    def apply(obs, action):
+        lead = action.shape
+        out = fn(obs.reshape((-1, *obs.shape[len(lead):])), action.reshape(-1))
+        return out.reshape(lead)
+    return apply
+
+
+def test_diagnostics_find_no_spurious_reward_with_an_exact_error_model(teacher_dirs):
+    """E forced to the exact difference r_target - M: the adapted reward is the true one,
+    so its return is the true return and nothing of it is spurious (M's and E's parts
+    cancel); with E = 0 the source M's reward on the target task is spurious; the teacher
+    itself is 0 KL from the original, a perturbed one is not; `adapt` reports the
+    diagnostics of the same evaluation."""
+    env = envs.make("navigation")
+    target = env.task("target").replace(time_decay=jnp.float32(0.0))
+    base = tiny_art("unused", teacher_dirs["source"], seeds=1)
+    cfg = replace(base, adapt=replace(base.adapt, eval_episodes=16))
+    teacher = teachers.load_teacher(teacher_dirs["source"])
+    oracle = _flat(_oracle_target_reward)
+
+    class ExactError(methods.ART):
+        def error(self, mstate, obs, action):
+            return oracle(obs, action) - self.model(mstate, obs, action)
+
+    exact = ExactError(env, cfg, teacher, env.task("source"))
+    plain = methods.ART(env, cfg, teacher, env.task("source"))
+    mstate = plain.init(jax.random.PRNGKey(0), target)
+    key = jax.random.PRNGKey(3)
+    d = jax.jit(exact.diagnose)(mstate, mstate.params, target, key)
+    assert float(d["true_return"]) > 0  # the source teacher reaches the target goal at times
+    np.testing.assert_allclose(d["teacher_adapted_return"], d["true_return"], atol=1e-5)
+    assert abs(float(d["spurious_reward"])) < 1e-5 and float(d["spurious_steps"]) == 0
+    np.testing.assert_allclose(d["spurious_reward_m"], -d["spurious_reward_e"], atol=1e-4)
+    assert abs(float(d["teacher_kl_from_start"])) < 1e-6
+    m_only = jax.jit(plain.diagnose)(mstate, mstate.params, target, key)
+    np.testing.assert_allclose(m_only["true_return"], d["true_return"])  # the same episodes
+    assert float(m_only["spurious_reward_e"]) == 0.0
+    np.testing.assert_allclose(m_only["spurious_reward"], m_only["spurious_reward_m"], atol=1e-5)
+    assert float(m_only["spurious_steps"]) > 0 and abs(float(m_only["spurious_reward"])) > 1e-3
+    noisy = jax.tree.map(lambda p: p + 0.5 * jax.random.normal(jax.random.PRNGKey(4), p.shape),
+                         mstate.params)
+    assert float(jax.jit(plain.diagnose)(mstate, noisy, target, key)[
+        "teacher_kl_from_start"]) > 1e-3
+    adapted, metrics = jax.jit(plain.adapt)(mstate, key, target)
+    before = jax.jit(plain.diagnose)(mstate, mstate.params, target, jax.random.split(key)[0])
+    np.testing.assert_allclose(metrics["teacher_target_return_before"], before["true_return"])
+    assert set(methods.DIAGNOSTICS) <= set(metrics)
+    assert all(np.isfinite(float(metrics[k])) for k in methods.DIAGNOSTICS)
+
+
+def test_the_adaptation_time_limit_ends_the_teachers_episodes_there():
+    env = envs.make("navigation")
+    cfg = replace(presets.preset("navigation"), method="art")
+    cfg = replace(cfg, adapt=replace(cfg.adapt, time_limit=7))
+    art = methods.ART(env, cfg, _fake_teacher(env, cfg), env.task("source"))
+    target = env.task("target")
+    params = art.adaptation_params(target)
+    assert int(params.max_steps) == 7 and int(target.max_steps) == 100
+    mstate = art.init(jax.random.PRNGKey(0), target)
+    _, traj = ppo.rollout(env, params, art._teacher_policy(mstate.params), None,
+                          mstate.env_state, mstate.obs, mstate.mask, jax.random.PRNGKey(1), 30)
+    lengths = np.asarray(traj.episode_length)[np.asarray(traj.episode_done)]
+    assert lengths.size and lengths.max() == 7  # a random teacher: most episodes time out
+    unlimited = methods.ART(env, replace(cfg, adapt=replace(cfg.adapt, time_limit=0)),
+                            _fake_teacher(env, cfg), env.task("source"))
+    assert int(unlimited.adaptation_params(target).max_steps) == 100

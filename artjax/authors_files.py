@@ -1,0 +1,62 @@
+"""The authors' shipped files: their teacher policies and reward models as plain float32
+arrays (`NAME.npz`) with a JSON spec each (`NAME.json`: provenance, the layers to run,
+test vectors), found in `shared/data/authors-teachers/` and
+`shared/data/authors-reward-models/` above the checkout, or where `ARTJAX_AUTHORS_TEACHERS`
+and `ARTJAX_AUTHORS_REWARD_MODELS` point."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+TEACHERS, REWARD_MODELS = "authors-teachers", "authors-reward-models"
+ENV_VARS = {TEACHERS: "ARTJAX_AUTHORS_TEACHERS", REWARD_MODELS: "ARTJAX_AUTHORS_REWARD_MODELS"}
+WHAT = {TEACHERS: "policy", REWARD_MODELS: "reward model"}
+# The task each shipped teacher was trained on, in our env's task names.
+TEACHER_TASKS = {
+    "14room_ignore_rubble": "source", "14room_remove_rubble": "target",
+    "bidirection_tl": "source", "bidirection_br": "target",
+    "more_rubble_10rubble_perfect": "teacher",
+    "pacman_chaser": "source", "pacman_avoider": "target",
+}
+PREFIX = "authors:"  # `--teacher authors:NAME`: a shipped policy as the teacher
+
+
+def default_dir(kind: str = TEACHERS) -> Path:
+    """`shared/data/KIND` in the nearest folder above this file that has one (or the folder
+    the kind's environment variable names)."""
+    env = os.environ.get(ENV_VARS[kind])
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve()
+    for parent in here.parents:
+        cand = parent / "shared" / "data" / kind
+        if cand.is_dir():
+            return cand
+    return here.parents[2] / "shared" / "data" / kind
+
+
+def names(kind: str = TEACHERS, directory: str | Path | None = None) -> list[str]:
+    directory = Path(directory) if directory is not None else default_dir(kind)
+    return sorted(p.stem for p in directory.glob("*.json")) if directory.is_dir() else []
+
+
+def load(name: str, kind: str = TEACHERS,
+         directory: str | Path | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+    """`(spec, arrays)` of a shipped file; FileNotFoundError naming the folder, the known
+    names and the variable to set when it is missing."""
+    directory = Path(directory) if directory is not None else default_dir(kind)
+    spec_path, arr_path = directory / f"{name}.json", directory / f"{name}.npz"
+    if not spec_path.exists() or not arr_path.exists():
+        raise FileNotFoundError(
+            f"authors' {WHAT[kind]} {name!r} not found in {directory} (known: "
+            f"{', '.join(names(kind, directory)) or 'none'}); set {ENV_VARS[kind]} to the "
+            "folder holding NAME.json and NAME.npz"
+        )
+    spec = json.loads(spec_path.read_text())
+    with np.load(arr_path) as data:
+        arrays = {k: np.asarray(v, dtype=np.float32) for k, v in data.items()}
+    return spec, arrays
