@@ -125,12 +125,14 @@ def cmd_train(args) -> int:
 def cmd_teacher(args) -> int:
     root = Path(args.root) if args.root else None
     try:
-        cfg = teachers.teacher_config(args.env, args.task, args.total_steps or 0, root)
+        cfg = teachers.teacher_config(args.env, args.task, args.total_steps or 0, root,
+                                      seeds=args.seeds)
     except C.ConfigError as e:
         raise SystemExit(f"artjax teacher: bad config: {e}") from None
     _enable_compile_cache()
     try:
-        path = teachers.ensure_teacher(args.env, args.task, args.total_steps or 0, root)
+        path = teachers.ensure_teacher(args.env, args.task, args.total_steps or 0, root,
+                                       seeds=args.seeds)
     except RunError as e:
         raise SystemExit(f"artjax teacher: {e}") from None
     print(f"teacher {args.env}/{args.task}: {path} ({cfg.total_steps:,} steps)")
@@ -139,10 +141,10 @@ def cmd_teacher(args) -> int:
 
 def cmd_compare(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in C.METHODS]
+    unknown = [m for m in methods if m not in compare.known_methods()]
     if not methods or unknown:
         raise SystemExit(f"artjax compare: --methods: unknown method(s) {', '.join(unknown)}; "
-                         f"known: {', '.join(C.METHODS)}")
+                         f"known: {', '.join(compare.known_methods())}")
     try:
         base = _train_config(args)
         for m in methods:  # every method's config is checked before anything trains
@@ -244,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     hp.add_argument("--env", required=True)
     hp.add_argument("--task", default="source")
     hp.add_argument("--total-steps", type=int, default=0, help="0: the env preset's budget")
+    hp.add_argument("--seeds", type=int, default=1,
+                    help="seeds trained together; the best on the task teaches (an ideal "
+                    "teacher of the store has 3, `--ideal-teacher-seeds`)")
     hp.add_argument("--root", help="the store's folder (default $ARTJAX_TEACHERS or teachers/)")
     hp.set_defaults(func=cmd_teacher)
     vp = sub.add_parser("evaluate", help="evaluate a run's final policies")

@@ -299,6 +299,9 @@ class RunConfig:
     iaa: IAAConfig = field(default_factory=IAAConfig)
     teacher: str = ""  # the source teacher's run directory; "" = the teacher store's
     ideal_teacher: str = ""  # the `ideal` method's teacher (trained on `task`); "" = the store's
+    # The store trains the ideal teacher over this many seeds and keeps the best on the
+    # task, so that `ideal` is an upper line rather than one seed's luck.
+    ideal_teacher_seeds: int = 3
     teacher_task: str = "source"  # the task of the (non-ideal) teacher
     teacher_steps: int = 0  # steps to train a missing teacher; 0 = the env preset's total_steps
     devices: int = 1  # seeds split over this many devices (on the CPU: host devices)
@@ -367,7 +370,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     if cfg.member_loop not in MEMBER_LOOPS:
         raise ConfigError(f"member_loop: use one of {', '.join(MEMBER_LOOPS)}, got "
                           f"{cfg.member_loop!r}")
-    for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices"):
+    for name in ("seeds", "total_steps", "chunk_updates", "checkpoint_every", "devices",
+                 "ideal_teacher_seeds"):
         if getattr(cfg, name) <= 0:
             raise ConfigError(f"{name}: must be positive, got {getattr(cfg, name)}")
     if not cfg.checkpoint_min_interval_s >= 0:

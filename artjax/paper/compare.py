@@ -20,7 +20,7 @@ import numpy as np
 
 import envs
 from artjax import config as C
-from artjax.paper import curves, plots
+from artjax.paper import curves, plots, variants
 from artjax.run import evaluate, launch, runner, teachers
 
 LABELS = {
@@ -28,7 +28,7 @@ LABELS = {
     "no_advice": "no advice", "random": "random init (no advice)",
     "art_joint": "ART, joint-data reward model", "finetune": "finetune",
     "kickstarting": "kickstarting", "distill_reward": "distillation reward",
-    "iaa": "IAA",
+    "iaa": "IAA", **variants.LABELS,
 }
 
 
@@ -39,7 +39,21 @@ SAME_RUN = {"random": "no_advice"}
 
 
 def method_config(base: C.RunConfig, method: str, out: Path) -> C.RunConfig:
+    """`method`'s config in the compare directory `out`; a variant (`variants.VARIANTS`)
+    is its method with the variant's overrides for the env, under its own name."""
+    if method in variants.VARIANTS:
+        plain, ingredient = variants.VARIANTS[method]
+        if not variants.has(base.env, ingredient):
+            raise C.ConfigError(f"--methods: {method} does not exist for {base.env}")
+        cfg = C.override(replace(base, method=plain, out=str(out / method)),
+                         variants.overrides(base.env, ingredient))
+        return C.validate(cfg)
     return C.validate(replace(base, method=method, out=str(out / method)))
+
+
+def known_methods() -> tuple[str, ...]:
+    """The methods a comparison takes: every method and the named variants."""
+    return C.METHODS + tuple(variants.VARIANTS)
 
 
 def run_dir_of(out: Path, method: str) -> Path:
@@ -253,7 +267,8 @@ def report(base: C.RunConfig, methods: list[str], out: Path, episodes: int = 500
     min_steps = biased_steps(base)
     plots.plot_returns(out, methods, out / f"{figure}.png", title, reference=refs,
                        labels=LABELS, min_steps=min_steps)
-    advising = [m for m in methods if m in C.ADVISING_METHODS]
+    advising = [m for m in methods
+                if variants.VARIANTS.get(m, (m,))[0] in C.ADVISING_METHODS]
     figures = f"`{figure}.png` (return)"
     if advising:
         plots.plot_advice(out, advising, out / f"{advice_figure}.png",
@@ -265,8 +280,8 @@ def report(base: C.RunConfig, methods: list[str], out: Path, episodes: int = 500
         f"Figures: {figures}.",
     ]
     diagnostics = {}
-    for m in ("art", "art_joint"):
-        if m in methods:
+    for m in ("art", "art_joint", *variants.VARIANTS):
+        if m in methods and method_config(base, m, out).method in C.ADAPTING_METHODS:
             extra += _art_lines(out / m, LABELS[m])
             extra += _diagnostic_lines(out / m, LABELS[m])
             diagnostics[m] = adaptation_diagnostics(out / m)

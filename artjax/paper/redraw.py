@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from artjax import config as C
-from artjax.paper import compare, curves, plots, rubble_sweep
+from artjax.paper import compare, curves, plots, rubble_sweep, variants
 
 
 def runs_in(where: Path) -> list[str]:
@@ -48,7 +48,8 @@ def redraw(where: Path, methods: list[str], figure: str = "fig3", table: str = "
     written = [plots.plot_returns(where, methods, where / f"{figure}.png", title,
                                   reference=refs, labels=compare.LABELS,
                                   min_steps=compare.biased_steps(cfg))]
-    advising = [m for m in methods if m in C.ADVISING_METHODS
+    advising = [m for m in methods
+                if variants.VARIANTS.get(m, (m,))[0] in C.ADVISING_METHODS
                 and curves.has_metric(curves.read_rows(where / m), "advice_prob")]
     if advising:
         written.append(plots.plot_advice(where, advising, where / f"{figure}_advice.png",

@@ -75,6 +75,38 @@ def _overlap(a, b) -> bool:
 
 
 # --- claims ----------------------------------------------------------------------------------
+ADAPTING = (("art", "ART", "non_adaptive"), ("art_authors", "the authors' variant of ART",
+                                            "non_adaptive_authors"))
+
+
+def _adaptation_claims(env: str, table: dict | None) -> list[tuple[str, str, str, str]]:
+    """Per adapting line of the env's four-method table (ART, and the authors' variant
+    where it ran): whether its teacher ends no worse than it started on the true target
+    reward, and whether its student beats the non-adaptive one (with the same teacher)."""
+    rows = []
+    if table is None:
+        return rows
+    diags = table.get("adaptation_diagnostics", {})
+    for method, label, non_method in ADAPTING:
+        if method not in table.get("methods", {}):
+            continue
+        d = diags.get(method) or []
+        before = d[0]["teacher_target_return_before"] if d else None
+        after = d[-1]["teacher_target_return_after"] if d else None
+        rows.append((f"{env}: {label}'s adapted teacher no worse on the true target reward",
+                     f"before {_fmt_stat(before)}, after {_fmt_stat(after)}",
+                     NOT_RUN if not d else (FAILS if _below(after, before) else HOLDS),
+                     "holds unless the CI after the last adaptation is entirely below the "
+                     "one before the first"))
+        non = _auc(table, non_method) if non_method in table.get("methods", {}) else \
+            _auc(table, "non_adaptive")
+        art = _auc(table, method)
+        rows.append((f"{env}: {label}'s student beats the non-adaptive teacher's",
+                     f"AUC {_fmt_stat(art)}, non-adaptive {_fmt_stat(non)}",
+                     HOLDS if _below(non, art) else FAILS,
+                     "holds if the non-adaptive AUC CI is entirely below"))
+    return rows
+
 def claims(out: Path) -> list[tuple[str, str, str, str]]:
     """`(claim, ours, verdict, rule)` rows."""
     rows = []
@@ -104,6 +136,8 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
                          f"AUC non-adaptive {_fmt_stat(non)}, no advice {_fmt_stat(none)}",
                          verdict, "holds if non-adaptive's AUC CI is entirely below no "
                          "advice's"))
+    for env in ENVS:
+        rows += _adaptation_claims(env, fig3[env])
     for env in ENVS:
         t = fig5[env]
         if t is None:

@@ -36,10 +36,12 @@ def store_root() -> Path:
     return Path(os.environ.get("ARTJAX_TEACHERS", "teachers"))
 
 
-def teacher_config(env: str, task: str, steps: int = 0, root: Path | None = None):
-    """The config of the store's teacher for (env, task): the env preset, one seed."""
+def teacher_config(env: str, task: str, steps: int = 0, root: Path | None = None,
+                   seeds: int = 1):
+    """The config of the store's teacher for (env, task): the env preset, `seeds` seeds
+    trained together, of which the best on the task teaches (`best_seed`)."""
     cfg = presets.preset(env)
-    cfg = replace(cfg, task=task, seeds=1, seed=TEACHER_SEED, method="no_advice",
+    cfg = replace(cfg, task=task, seeds=seeds, seed=TEACHER_SEED, method="no_advice",
                   total_steps=steps or cfg.total_steps, teacher="")
     digest = teacher_hash(cfg)
     out = (root or store_root()) / f"{env}-{task}-{digest}"
@@ -74,23 +76,43 @@ def is_complete(run_dir: str | Path) -> bool:
 
 
 def ensure_teacher(env: str, task: str, steps: int = 0, root: Path | None = None,
-                   log=print) -> Path:
+                   log=print, seeds: int = 1) -> Path:
     """The store's teacher for (env, task), trained first if missing (resumed if a
     previous training stopped part-way)."""
-    cfg = teacher_config(env, task, steps, root)
+    cfg = teacher_config(env, task, steps, root, seeds)
     run_dir = Path(cfg.out)
     if is_complete(run_dir):
         return run_dir
     started = (run_dir / "config.json").exists()
     log(f"teacher {env}/{task}: {'resuming' if started else 'training'} {run_dir} "
-        f"({cfg.total_steps:,} steps)")
+        f"({cfg.total_steps:,} steps" + (f", {seeds} seeds, the best kept)" if seeds > 1
+                                         else ")"))
     runner.run(cfg, resume=started, local=True)
     return run_dir
 
 
+def best_seed(run_dir: str | Path) -> int:
+    """The member of a finished run with the highest mean return over its last 10% of
+    updates (the first such on a tie; 0 for a one-seed run)."""
+    rows = [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().split("\n")
+            if line.strip()]
+    seeds = sorted({r["seed"] for r in rows})
+    if len(seeds) <= 1:
+        return 0
+    last = max(r["update"] for r in rows)
+    since = last - max(1, last // 10)
+    score = []
+    for s in seeds:
+        vals = [r["return_mean"] for r in rows if r["seed"] == s and r["update"] > since
+                and r.get("return_mean") is not None]
+        score.append(sum(vals) / len(vals) if vals else float("-inf"))
+    return max(range(len(seeds)), key=lambda i: (score[i], -i))
+
+
 def load_teacher(run_dir: str | Path) -> Teacher:
-    """The policy of a finished run (its first seed) as a Teacher, or the authors' shipped
-    policy `authors:NAME` (its network and weights as shipped, fine-tunable)."""
+    """The policy of a finished run (its best seed, `best_seed`) as a Teacher, or the
+    authors' shipped policy `authors:NAME` (its network and weights as shipped,
+    fine-tunable)."""
     if str(run_dir).startswith(authors_files.PREFIX):
         return load_authors_teacher(str(run_dir)[len(authors_files.PREFIX):])
     run_dir = Path(run_dir)
@@ -100,7 +122,8 @@ def load_teacher(run_dir: str | Path) -> Teacher:
             f"`artjax train --resume {run_dir}` or train one with `artjax teacher`"
         )
     cfg, trainer, _, state = runner.load_run(run_dir)  # a teacher has no teacher
-    params = jax.tree.map(lambda x: x[0], state.params)
+    member = best_seed(run_dir)
+    params = jax.tree.map(lambda x: x[member], state.params)
     return Teacher(network=trainer.network, params=params, task=cfg.task, run_dir=str(run_dir))
 
 
@@ -136,8 +159,9 @@ def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
                 f"{flag} {given}: {what} {task!r}; this one was trained on {teacher.task!r}"
             )
         return teacher
+    seeds = cfg.ideal_teacher_seeds if cfg.method == "ideal" else 1
     if not train:
-        store = teacher_config(cfg.env, task, cfg.teacher_steps)
+        store = teacher_config(cfg.env, task, cfg.teacher_steps, seeds=seeds)
         if not is_complete(store.out):
             raise RunError(
                 f"teacher {cfg.env}/{task} is not in the store ({store.out}) and the "
@@ -146,4 +170,4 @@ def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
                 + (f" --total-steps {cfg.teacher_steps}`" if cfg.teacher_steps else "`")
                 + ", or give --teacher")
         return load_teacher(store.out)
-    return load_teacher(ensure_teacher(cfg.env, task, cfg.teacher_steps, log=log))
+    return load_teacher(ensure_teacher(cfg.env, task, cfg.teacher_steps, log=log, seeds=seeds))
