@@ -1,8 +1,9 @@
 """Which of the authors' ingredients decides whether ART's teacher adaptation helps.
 
-Per env, one `artjax compare` directory per row, each with ART and the non-adaptive
-teacher (rows that change the teacher bring their own non-adaptive run), beside one
-directory of the reference lines (no advice, the ideal teacher). Rows add the authors'
+Per env, one `artjax compare` directory per row with its ART run, beside one directory of
+the reference lines (no advice, the ideal teacher); the `art` row and the `teacher` row
+also train the non-adaptive teacher's student, which the rows with the same teacher are
+compared with. Rows add the authors'
 ingredients one after another (SPEC.md, "How the authors' code actually adapts the
 teacher"):
 
@@ -46,6 +47,12 @@ def rows_for(env: str, asked: list[str]) -> list[str]:
     return [r for r in asked if r == "art" or variants.has(env, r)]
 
 
+# The row whose non-adaptive run a row compares with: the rows that keep our teacher share
+# the `art` row's, those with the authors' teacher the `teacher` row's.
+def non_adaptive_row(row: str) -> str:
+    return "teacher" if row in ("teacher", "authors") else "art"
+
+
 def _stat(results: dict, method: str, key: str) -> dict | None:
     s = results.get("methods", {}).get(method)
     return s.get(key) if s else None
@@ -69,8 +76,10 @@ def summarise(where: Path, env: str, rows: list[str]) -> dict:
                         "spurious_reward_e", "teacher_adapted_return"):
                 entry[key] = diags[-1][key]
             entry["adaptations"] = len(diags)
-        for m in ("art", "non_adaptive"):
-            entry[m] = {k: _stat(res, m, k) for k in ("auc", "final")}
+        entry["art"] = {k: _stat(res, "art", k) for k in ("auc", "final")}
+        own = where / non_adaptive_row(row) / "results.json"
+        non = json.loads(own.read_text()) if own.exists() else {}
+        entry["non_adaptive"] = {k: _stat(non, "non_adaptive", k) for k in ("auc", "final")}
         table[row] = entry
     return table
 
@@ -166,9 +175,10 @@ def main(argv=None) -> int:
     compare.report(base, ["no_advice", "ideal"], refs_dir, episodes=args.episodes)
     for row, cfg in configs.items():
         t_row = time.perf_counter()
-        compare.run_methods(cfg, ["art", "non_adaptive"], Path(cfg.out),
+        methods = ["art", "non_adaptive"] if non_adaptive_row(row) == row else ["art"]
+        compare.run_methods(cfg, methods, Path(cfg.out),
                             log=lambda s, r=row: print(f"[{r}] {s}", flush=True))
-        compare.report(cfg, ["art", "non_adaptive"], Path(cfg.out), episodes=args.episodes)
+        compare.report(cfg, methods, Path(cfg.out), episodes=args.episodes)
         print(f"[{row}] done in {time.perf_counter() - t_row:.0f} s", flush=True)
     ref = json.loads((refs_dir / "results.json").read_text())
     reference = {m: _stat(ref, m, "auc") for m in ("no_advice", "ideal")}

@@ -57,6 +57,52 @@ def run_policy_layers(layers: list[dict], arrays: dict, x: jax.Array) -> jax.Arr
     return x
 
 
+def _conv_nhwc(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+    """A k x k, stride-1, VALID convolution of NHWC `x` with an OIHW kernel as one 2-D
+    product of the k^2 shifted views (im2col): XLA:CPU runs small convolutions far below
+    its matrix-product speed (the same reason as `cpu_kernels.Conv2x2`)."""
+    k = w.shape[-1]
+    *lead, h, wd, c = x.shape
+    views = [x[..., i:h - k + 1 + i, j:wd - k + 1 + j, :] for i in range(k) for j in range(k)]
+    patches = jnp.concatenate(views, axis=-1) if len(views) > 1 else views[0]
+    kernel = jnp.transpose(w, (2, 3, 1, 0)).reshape(k * k * c, w.shape[0])
+    out = patches.reshape(-1, k * k * c) @ kernel
+    return out.reshape((*patches.shape[:-1], w.shape[0])) + b
+
+
+def run_policy_layers_nhwc(layers: list[dict], arrays: dict, x: jax.Array) -> jax.Array:
+    """`run_policy_layers` on NHWC inputs (the policy's NCHW input transposed back), with
+    the convolutions as im2col products and the flatten in torch's CHW order: the same
+    function up to float32 rounding, at matrix-product speed on the CPU."""
+    for layer in layers:
+        op = layer["op"]
+        if op == "pad":
+            (a, b), (c, d) = layer["pad"]
+            x = jnp.pad(x, ((0, 0), (a, b), (c, d), (0, 0)))
+        elif op == "conv2d":
+            if layer.get("stride", 1) != 1:
+                raise ValueError("the NHWC path runs stride-1 convolutions only")
+            x = _conv_nhwc(x, arrays[layer["weight"]], arrays[layer["bias"]])
+            if layer.get("activation") == "relu":
+                x = jax.nn.relu(x)
+        elif op == "maxpool2d":
+            k, s = layer["kernel"], layer["stride"]
+            if k != s:
+                raise ValueError("the NHWC path pools non-overlapping windows only")
+            n, h, w, c = x.shape
+            x = x[:, : h // k * k, : w // k * k, :].reshape(n, h // k, k, w // k, k, c)
+            x = x.max(axis=(2, 4))
+        elif op == "flatten":
+            x = jnp.transpose(x, (0, 3, 1, 2)).reshape(x.shape[0], -1)  # torch's CHW order
+        elif op == "dense":
+            x = x @ arrays[layer["weight"]].T + arrays[layer["bias"]]
+            if layer.get("activation") == "relu":
+                x = jax.nn.relu(x)
+        else:
+            raise ValueError(f"unknown layer op {op!r} in an authors' policy spec")
+    return x
+
+
 def policy_input(spec: dict, obs: jax.Array) -> jax.Array:
     """A batch of our observations (B, *obs_shape) as the policy's NCHW float input."""
     x = obs.astype(jnp.float32)
@@ -87,7 +133,8 @@ class _PolicyTower(nn.Module):
         arrays = _declare(self, shapes)
         lead = x.shape[: x.ndim - self.obs_rank]
         flat = x.reshape((-1, *x.shape[x.ndim - self.obs_rank:]))
-        y = run_policy_layers(spec[self.tower], arrays, policy_input(spec, flat))
+        nchw = policy_input(spec, flat)
+        y = run_policy_layers_nhwc(spec[self.tower], arrays, jnp.transpose(nchw, (0, 2, 3, 1)))
         return y.reshape((*lead, y.shape[-1]))
 
 

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 import envs
+from artjax import authors_files
 from artjax import config as C
 from artjax.paper import curves, plots, variants
 from artjax.run import evaluate, launch, runner, teachers
@@ -124,13 +125,18 @@ def teacher_return(cfg: C.RunConfig, method: str, episodes: int, seed: int = 777
     figures that share a teacher (Fig. 3, 5 and 12) evaluate it once."""
 
     teacher = teachers.resolve(replace(cfg, method=method))
-    cache = Path(teacher.run_dir) / "teacher_eval.json"
+    shipped = teacher.run_dir.startswith(authors_files.PREFIX)
+    # a shipped policy's evaluations are kept in the teacher store, under its name
+    home = (teachers.store_root() / teacher.run_dir.replace(":", "-") if shipped
+            else Path(teacher.run_dir))
+    home.mkdir(parents=True, exist_ok=True)
+    cache = home / "teacher_eval.json"
     key = f"{cfg.task}/{episodes}/{seed}"
     try:
         known = json.loads(cache.read_text()) if cache.exists() else {}
     except ValueError:
         known = {}
-    latest = Path(teacher.run_dir) / "checkpoints" / "LATEST"
+    latest = home / "checkpoints" / "LATEST"
     fresh = cache.exists() and (not latest.exists()
                                 or cache.stat().st_mtime >= latest.stat().st_mtime)
     if key in known and fresh:
