@@ -84,27 +84,20 @@ def summarise(where: Path, env: str, rows: list[str]) -> dict:
     return table
 
 
+def _versus(a: dict | None, b: dict | None, above: str, below: str) -> str:
+    """`above` if a's CI lies entirely above b's, `below` if entirely below."""
+    if not a or not b:
+        return "n/a"
+    if a["lo"] > b["hi"]:
+        return above
+    return below if a["hi"] < b["lo"] else "within CI"
+
+
 def verdicts(entry: dict) -> tuple[str, str]:
-    """(teacher: better / worse / no change beyond the CIs, ART's student vs non-adaptive)."""
-    b, a = entry.get("before"), entry.get("after")
-    if not b or not a:
-        teacher = "n/a"
-    elif a["lo"] > b["hi"]:
-        teacher = "better"
-    elif a["hi"] < b["lo"]:
-        teacher = "worse"
-    else:
-        teacher = "within CI"
-    art, non = entry["art"]["auc"], entry["non_adaptive"]["auc"]
-    if not art or not non:
-        student = "n/a"
-    elif art["lo"] > non["hi"]:
-        student = "ART better"
-    elif art["hi"] < non["lo"]:
-        student = "ART worse"
-    else:
-        student = "within CI"
-    return teacher, student
+    """(the teacher after against before, ART's student against the non-adaptive one)."""
+    return (_versus(entry.get("after"), entry.get("before"), "better", "worse"),
+            _versus(entry["art"]["auc"], entry["non_adaptive"]["auc"], "ART better",
+                    "ART worse"))
 
 
 def markdown(env: str, table: dict, reference: dict, seeds: int, steps: int) -> str:
@@ -147,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=0, help="student steps; 0: the cpu scale's")
     ap.add_argument("--episodes", type=int, default=100,
                     help="episodes to evaluate the teachers on the student's task")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the reference lines (no advice, the ideal teacher)")
     ap.add_argument("--set", action="append", default=[], metavar="ROW:FIELD=VALUE",
                     help="an extra override for one row (e.g. teacher:adapt.iterations=10)")
     args = ap.parse_args(argv)
@@ -170,9 +165,11 @@ def main(argv=None) -> int:
         configs[row] = C.validate(C.override(replace(base, out=str(where / row)), changes))
     refs_dir = where / "reference"
     t0 = time.perf_counter()
-    compare.run_methods(C.validate(replace(base, out=str(refs_dir))), ["no_advice", "ideal"],
-                        refs_dir, log=lambda s: print(f"[reference] {s}", flush=True))
-    compare.report(base, ["no_advice", "ideal"], refs_dir, episodes=args.episodes)
+    if not args.no_reference:
+        compare.run_methods(C.validate(replace(base, out=str(refs_dir))),
+                            ["no_advice", "ideal"], refs_dir,
+                            log=lambda s: print(f"[reference] {s}", flush=True))
+        compare.report(base, ["no_advice", "ideal"], refs_dir, episodes=args.episodes)
     for row, cfg in configs.items():
         t_row = time.perf_counter()
         methods = ["art", "non_adaptive"] if non_adaptive_row(row) == row else ["art"]
@@ -180,7 +177,8 @@ def main(argv=None) -> int:
                             log=lambda s, r=row: print(f"[{r}] {s}", flush=True))
         compare.report(cfg, methods, Path(cfg.out), episodes=args.episodes)
         print(f"[{row}] done in {time.perf_counter() - t_row:.0f} s", flush=True)
-    ref = json.loads((refs_dir / "results.json").read_text())
+    ref_file = refs_dir / "results.json"
+    ref = json.loads(ref_file.read_text()) if ref_file.exists() else {}
     reference = {m: _stat(ref, m, "auc") for m in ("no_advice", "ideal")}
     table = summarise(where, args.env, rows)
     (where / "ablation.json").write_text(json.dumps(

@@ -33,6 +33,11 @@ def _maxpool(x: jax.Array, k: int, s: int) -> jax.Array:
     return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 1, k, k), (1, 1, s, s), "VALID")
 
 
+def _dense(layer: dict, arrays: dict, x: jax.Array) -> jax.Array:
+    x = x @ arrays[layer["weight"]].T + arrays[layer["bias"]]
+    return jax.nn.relu(x) if layer.get("activation") == "relu" else x
+
+
 def run_policy_layers(layers: list[dict], arrays: dict, x: jax.Array) -> jax.Array:
     """A policy spec's layer list (pad, conv2d, maxpool2d, flatten, dense) on NCHW inputs."""
     for layer in layers:
@@ -49,9 +54,7 @@ def run_policy_layers(layers: list[dict], arrays: dict, x: jax.Array) -> jax.Arr
         elif op == "flatten":
             x = x.reshape(x.shape[0], -1)
         elif op == "dense":
-            x = x @ arrays[layer["weight"]].T + arrays[layer["bias"]]
-            if layer.get("activation") == "relu":
-                x = jax.nn.relu(x)
+            x = _dense(layer, arrays, x)
         else:
             raise ValueError(f"unknown layer op {op!r} in an authors' policy spec")
     return x
@@ -95,9 +98,7 @@ def run_policy_layers_nhwc(layers: list[dict], arrays: dict, x: jax.Array) -> ja
         elif op == "flatten":
             x = jnp.transpose(x, (0, 3, 1, 2)).reshape(x.shape[0], -1)  # torch's CHW order
         elif op == "dense":
-            x = x @ arrays[layer["weight"]].T + arrays[layer["bias"]]
-            if layer.get("activation") == "relu":
-                x = jax.nn.relu(x)
+            x = _dense(layer, arrays, x)
         else:
             raise ValueError(f"unknown layer op {op!r} in an authors' policy spec")
     return x
