@@ -44,8 +44,14 @@ def names(kind: str = TEACHERS, directory: str | Path | None = None) -> list[str
     return sorted(p.stem for p in directory.glob("*.json")) if directory.is_dir() else []
 
 
+def spec(name: str, kind: str = TEACHERS, directory: str | Path | None = None) -> dict:
+    """The JSON spec of a shipped file alone (its arrays not read); errors as `load`."""
+    return load(name, kind, directory, arrays=False)[0]
+
+
 def load(name: str, kind: str = TEACHERS,
-         directory: str | Path | None = None) -> tuple[dict, dict[str, np.ndarray]]:
+         directory: str | Path | None = None,
+         arrays: bool = True) -> tuple[dict, dict[str, np.ndarray]]:
     """`(spec, arrays)` of a shipped file; FileNotFoundError naming the folder, the known
     names and the variable to set when it is missing."""
     directory = Path(directory) if directory is not None else default_dir(kind)
@@ -57,6 +63,7 @@ def load(name: str, kind: str = TEACHERS,
             "folder holding NAME.json and NAME.npz"
         )
     spec = json.loads(spec_path.read_text())
+    if not arrays:
+        return spec, {}
     with np.load(arr_path) as data:
-        arrays = {k: np.asarray(v, dtype=np.float32) for k, v in data.items()}
-    return spec, arrays
+        return spec, {k: np.asarray(v, dtype=np.float32) for k, v in data.items()}

@@ -494,7 +494,7 @@ def _validate_teachers(cfg: RunConfig) -> None:
                               f"{authors_files.default_dir(authors_files.TEACHERS)} (known: "
                               f"{', '.join(known) or 'none'}; set "
                               f"{authors_files.ENV_VARS[authors_files.TEACHERS]})")
-        spec, _ = authors_files.load(policy, authors_files.TEACHERS)
+        spec = authors_files.spec(policy, authors_files.TEACHERS)
         if spec["env"] != cfg.env:
             raise ConfigError(f"{name}: {policy!r} is a {spec['env']} policy, not {cfg.env}'s")
     if cfg.reward_model.pretrained:

@@ -131,7 +131,7 @@ def load_authors_teacher(name: str) -> Teacher:
     """The authors' shipped policy `name` as a Teacher trained on its task
     (`authors_files.TEACHER_TASKS`); RunError when its files are missing."""
     try:
-        spec, _ = authors_files.load(name, authors_files.TEACHERS)
+        spec = authors_files.spec(name, authors_files.TEACHERS)
     except FileNotFoundError as e:
         raise RunError(str(e)) from None
     env = envs.make(spec["env"])
