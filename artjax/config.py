@@ -35,6 +35,7 @@ LOG_PROBS = ("student", "sampled", "mixture", "teacher")
 # The reward models' options (`RewardModelConfig`; `artjax.reward_model` implements them).
 ROUNDINGS = ("none", "round")
 ERROR_TARGETS = ("r_minus_m", "m_minus_r")
+TEACHER_SAMPLES = ("all", "rewarded")
 RECIPES = ("", "authors")
 
 
@@ -164,6 +165,15 @@ class RewardModelConfig:
     plain MSE); `m_loss` and `e_loss` add the authors' rounding-aware weights
     (`LossWeights`). `teacher_steps` is omega, the teacher's own steps collected in its task
     for D_T; `buffer_size` the student samples kept for D_S (a ring buffer on the device).
+    D_T as the authors built theirs (USAR): `random_steps` steps of a uniformly random legal
+    policy in the source task, `teacher_samples` "rewarded" keeps only the teacher's
+    rewarded steps (the rest of its coverage comes from the random policy), and each
+    rewarded sample of D_T has a near miss with probability `near_misses`: the same state
+    with the agent turned (facing-grid envs) or another legal action, labelled with the
+    env's own reward of that (s, a), which is 0 nearly always (the authors assumed 0). D_T
+    then holds its samples in `random_steps` + `teacher_steps` slots ("all") or
+    `random_steps` + `teacher_steps // 4` ("rewarded": room for rewarded steps and near
+    misses on up to a quarter of the teacher's steps; metrics `d_t_samples`, `d_t_dropped`).
     `rounding` "round" rounds the adapted reward to the nearest integer and `binarize` fits
     M (and E's targets) to 1[r > 0] instead of r, as the authors did in USAR (together they
     turn the adapted reward into an event indicator, leaving no small spurious reward for
@@ -189,6 +199,9 @@ class RewardModelConfig:
     holdout: float = 0.1
     nonzero_weight: float = 1.0
     teacher_steps: int = 50_000
+    random_steps: int = 0
+    teacher_samples: str = "all"
+    near_misses: float = 0.0
     buffer_size: int = 65_536
     rounding: str = "none"
     binarize: bool = False
@@ -523,11 +536,21 @@ def _validate_reward_model(cfg: RunConfig) -> None:
                 raise ConfigError(f"reward_model.{which}.{f.name}: a weight >= 0, got {v}")
     if not 0.0 <= r.holdout < 1.0:
         raise ConfigError(f"reward_model.holdout: a fraction in [0, 1), got {r.holdout}")
+    if r.random_steps < 0:
+        raise ConfigError(f"reward_model.random_steps: random-policy steps for D_T, >= 0, got "
+                          f"{r.random_steps}")
+    if not 0.0 <= r.near_misses <= 1.0:
+        raise ConfigError(f"reward_model.near_misses: a probability in [0, 1], got "
+                          f"{r.near_misses}")
     for name, allowed in (("rounding", ROUNDINGS), ("error_target", ERROR_TARGETS),
-                          ("recipe", RECIPES)):
+                          ("recipe", RECIPES), ("teacher_samples", TEACHER_SAMPLES)):
         if getattr(r, name) not in allowed:
             raise ConfigError(f"reward_model.{name}: use one of "
                               f"{', '.join(repr(a) for a in allowed)}, got {getattr(r, name)!r}")
+    if r.teacher_samples == "rewarded" and r.random_steps == 0 and not r.pretrained:
+        raise ConfigError("reward_model.teacher_samples: 'rewarded' keeps only the teacher's "
+                          "rewarded steps, so D_T needs reward_model.random_steps > 0 for its "
+                          "unrewarded ones")
     if r.network not in ("objects", "mlp"):
         raise ConfigError(
             f"reward_model.network: the observation encoding, 'objects' or 'mlp', got {r.network!r}"

@@ -140,8 +140,10 @@ def preset(env: str) -> RunConfig:
 # wrong, +10 over, +10 where M - r > 0), the teacher's reward round(M - E), M refit on
 # D_T + D_S after each E (100 epochs at 1e-5), M 1000 epochs at 2.5e-4 and E 100 at 1e-4 in
 # batches of 4096, and the teacher's own episode limit in adaptation (USAR 250,
-# navigation 90). Pacman: ReLU'd heads (M >= 0, E >= 0, reward M - E), plain MSE on
-# unscaled rewards, M 300 epochs at 1e-3 on the whole D_T.
+# navigation 90). Their D_T: a random policy's steps (10,000 USAR episodes; here as many
+# random steps as the preset's teacher steps), the teacher's rewarded steps only, and near
+# misses of a third of the rewarded ones. Pacman: ReLU'd heads (M >= 0, E >= 0, reward
+# M - E), plain MSE on unscaled rewards, M 300 epochs at 1e-3 on the whole D_T.
 _GRID_RECIPE = {
     "reward_model.binarize": True, "reward_model.rounding": "round",
     "reward_model.error_target": "m_minus_r",
@@ -153,12 +155,16 @@ _GRID_RECIPE = {
     "reward_model.minibatch_size": 4096,
     "reward_model.refit_m": True, "reward_model.refit_epochs": 100,
     "reward_model.refit_lr": 1e-5,
+    "reward_model.teacher_samples": "rewarded", "reward_model.near_misses": 1 / 3,
 }
 RECIPES = {
     "authors": {
-        "usar": {**_GRID_RECIPE, "adapt.time_limit": 250},
-        "usar10": {**_GRID_RECIPE, "adapt.time_limit": 250},
-        "navigation": {**_GRID_RECIPE, "adapt.time_limit": 90},
+        "usar": {**_GRID_RECIPE, "adapt.time_limit": 250,
+                 "reward_model.random_steps": 65_536},
+        "usar10": {**_GRID_RECIPE, "adapt.time_limit": 250,
+                   "reward_model.random_steps": 65_536},
+        "navigation": {**_GRID_RECIPE, "adapt.time_limit": 90,
+                       "reward_model.random_steps": 20_480},
         "pacman": {
             "reward_model.nonnegative": True, "reward_model.error_target": "m_minus_r",
             "reward_model.scale_targets": False, "reward_model.epochs": 300,

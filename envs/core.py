@@ -105,6 +105,16 @@ class Environment:
     def render(self, state) -> jax.Array:
         raise NotImplementedError(f"{self.name} has no renderer")
 
+    def near_miss(self, key: jax.Array, obs: jax.Array, state, action: jax.Array, params):
+        """A near miss of the step `(state, action)`: `(obs, state, action)` of the same
+        state with another legal action, drawn uniformly (`action` itself where no other is
+        legal). The authors' negatives for a reward model: what the rewarded step looks
+        like when it should not pay (label it with `transition`'s reward)."""
+        mask = self.action_mask(state, params)
+        others = mask & (jnp.arange(self.num_actions) != action)
+        other = jax.random.categorical(key, jnp.where(others, 0.0, -jnp.inf))
+        return obs, state, jnp.where(others.any(), other, action).astype(jnp.int32)
+
     # --- public API --------------------------------------------------------------------
     def reset(self, key: jax.Array, params=None):
         """Start an episode: `(obs, state)`."""

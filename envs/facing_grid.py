@@ -33,6 +33,23 @@ AGENT_OBJECT, AGENT_COLOUR = 10, 0
 DIR_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int32)
 
 
+class TurnedNearMiss:
+    """Near misses as the authors built theirs (`world_model/process_data/augment_nonzero.py`):
+    with probability 3/4 the agent turned to one of its three other directions, the action
+    kept; otherwise another legal action (`Environment.near_miss`). Mix in before
+    `Environment` in an env with `agent_dir` in its state and an `observe(state)`."""
+
+    def near_miss(self, key, obs, state, action, params):
+        k_turn, k_dir, k_act = jax.random.split(key, 3)
+        turned = state.replace(
+            agent_dir=(state.agent_dir + jax.random.randint(k_dir, (), 1, 4)) % 4)
+        obs_a, state_a, action_a = super().near_miss(k_act, obs, state, action, params)
+        turn = jax.random.uniform(k_turn) < 0.75
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(turn, x, y), a, b)  # noqa: E731
+        return (jnp.where(turn, self.observe(turned, params), obs_a), pick(turned, state_a),
+                jnp.where(turn, action, action_a))
+
+
 def base_codes(cells: np.ndarray) -> np.ndarray:
     """The (W, H, 3) uint8 encoding of the static grid (no objects, no agent)."""
     table = np.zeros((3, 3), dtype=np.uint8)

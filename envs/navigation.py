@@ -36,7 +36,7 @@ class NavigationState:
     episode_return: jax.Array
 
 
-class Navigation(Environment):
+class Navigation(fg.TurnedNearMiss, Environment):
     """`navigation`: tasks `source` (goal top-left) and `target` (goal bottom-right)."""
 
     event_names = ("goal_reached",)

@@ -59,7 +59,7 @@ def usar_params(rubble: float, victim: float = 1.0, max_steps: int = 500) -> USA
     )
 
 
-class USAR(Environment):
+class USAR(fg.TurnedNearMiss, Environment):
     """USAR with `num_rubble` rubble in distinct blocks and one victim (`usar`, `usar10`)."""
 
     event_names = ("rubble_removed", "victim_reached")

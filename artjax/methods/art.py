@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from artjax import ppo, reward_model
+from artjax import ppo, reward_model, source_data
 from artjax.config import ConfigError, RunConfig
 from artjax.methods.base import FixedTeacher, Teacher
 from artjax.nn.authors import authors_reward_model
@@ -41,6 +41,7 @@ class ARTState:
     m_metrics: dict  # M's fit on D_T (constant after init)
     e_key: jax.Array  # E's fitting key: one held-out split for all of a seed's adaptations
     d_t: Any = None  # D_T itself, kept where M is refit on D_T and D_S (art_joint, refit_m)
+    d_t_valid: Any = None  # which of D_T's slots hold samples (None: all)
 
 
 # The diagnostics of an adaptation (`ART.diagnose`), NaN where `adapt.eval_episodes` is 0.
@@ -53,7 +54,8 @@ ADAPT_METRICS = (
     "e_train_loss", "e_holdout_loss", "e_holdout_nonzero_loss", "m_on_student_loss",
     "teacher_model_return", "teacher_target_return", "teacher_kl",
 ) + DIAGNOSTICS
-M_METRICS = ("m_train_loss", "m_holdout_loss", "m_holdout_nonzero_loss", "m_holdout_target_var")
+M_METRICS = ("m_train_loss", "m_holdout_loss", "m_holdout_nonzero_loss", "m_holdout_target_var",
+             "d_t_samples", "d_t_dropped")
 
 
 class ART(FixedTeacher):
@@ -85,6 +87,13 @@ class ART(FixedTeacher):
                 raise ConfigError(f"reward_model.pretrained: {rm.pretrained!r} is the authors' "
                                   f"{spec['env']} model, not {config.env}'s")
         self.e_sign = -1.0 if rm.error_target == "m_minus_r" else 1.0
+        # D_T built as the authors built theirs (`source_data`), pure JAX envs only.
+        self.authors_d_t = bool(rm.random_steps or rm.near_misses
+                                or rm.teacher_samples != "all")
+        if self.authors_d_t and getattr(env, "pipelined", False):
+            raise ConfigError(f"reward_model.random_steps / near_misses / teacher_samples: "
+                              f"{config.env}'s emulators step on the host; D_T there is the "
+                              "teacher's own rollouts (leave these at 0, 0, 'all')")
         self.keeps_d_t = self.keeps_d_t or rm.refit_m
         self.teacher_cfg = config.adapt.teacher_ppo
         self.teacher_optimizer = ppo.make_optimizer(self.teacher_cfg)
@@ -123,24 +132,38 @@ class ART(FixedTeacher):
             obs, st = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k, n), p)
             return obs, st, jax.vmap(env.action_mask, in_axes=(0, None))(st, p)
 
-        # D_T: omega steps of the teacher in its source task.
-        k_dt_reset, k_dt_roll = jax.random.split(k_dt)
         n = tc.num_envs
-        obs, st, mask = reset(k_dt_reset, self.source_params, n)
-        length = max(1, -(-rm.teacher_steps // n))
-        _, traj = ppo.rollout(env, self.source_params, policy, None, st, obs, mask,
-                              k_dt_roll, length)
-        d_t = reward_model.Samples(
-            obs=traj.obs.reshape((-1, *traj.obs.shape[2:])), action=traj.action.reshape(-1),
-            reward=self._targets(traj.reward.reshape(-1)),
-        )
+        if self.authors_d_t:  # random coverage + rewarded steps + near misses
+            d_t, d_t_valid = source_data.collect(
+                env, self.source_params, policy, k_dt, n, teacher_steps=rm.teacher_steps,
+                random_steps=rm.random_steps, rewarded_only=rm.teacher_samples == "rewarded",
+                near_miss_prob=rm.near_misses)
+            # slots: the random steps, and the teacher's (all, or room for its rewarded
+            # steps and their near misses up to a quarter of them)
+            size = rm.random_steps + (rm.teacher_steps if rm.teacher_samples == "all"
+                                      else max(1, rm.teacher_steps // 4))
+            count = jnp.sum(d_t_valid)
+            d_t, d_t_valid = source_data.pack(d_t, d_t_valid, size)
+            dropped = count - jnp.sum(d_t_valid)
+            d_t = d_t._replace(reward=self._targets(d_t.reward))
+        else:  # D_T: omega steps of the teacher in its source task.
+            k_dt_reset, k_dt_roll = jax.random.split(k_dt)
+            obs, st, mask = reset(k_dt_reset, self.source_params, n)
+            length = max(1, -(-rm.teacher_steps // n))
+            _, traj = ppo.rollout(env, self.source_params, policy, None, st, obs, mask,
+                                  k_dt_roll, length)
+            d_t = reward_model.Samples(
+                obs=traj.obs.reshape((-1, *traj.obs.shape[2:])),
+                action=traj.action.reshape(-1), reward=self._targets(traj.reward.reshape(-1)),
+            )
+            d_t_valid, dropped = None, jnp.int32(0)
         if self.m_pretrained is not None:  # the authors' M as shipped, scored on D_T
             m_params = self.m_pretrained
-            m_metrics = reward_model.scores(self.m_net, m_params, d_t)
+            m_metrics = reward_model.scores(self.m_net, m_params, d_t, d_t_valid)
         else:
             m_params = reward_model.init_params(self.m_net, k_m, d_t.obs[:1])
-            m_params, m_metrics = reward_model.fit(self.m_net, m_params, d_t, None, k_fit, rm,
-                                                   loss_weights=rm.m_loss)
+            m_params, m_metrics = reward_model.fit(self.m_net, m_params, d_t, d_t_valid,
+                                                   k_fit, rm, loss_weights=rm.m_loss)
         # E starts at exactly 0 (a zero output layer): before its first fit, M + E = M. A
         # ReLU'd E starts just above 0 instead, where its gradient is not 0.
         e_params = reward_model.scale_head(
@@ -153,9 +176,13 @@ class ART(FixedTeacher):
             obs=obs, mask=mask, kl_coeff=jnp.float32(tc.kl_coeff), key=k_run,
             env_steps=jnp.int32(0), m_params=m_params, e_params=e_params, buffer=buffer,
             e_key=k_efit, d_t=d_t if self.keeps_d_t else None,
-            m_metrics={f"m_{k}": m_metrics[k] for k in
-                       ("train_loss", "holdout_loss", "holdout_nonzero_loss",
-                        "holdout_target_var")},
+            d_t_valid=d_t_valid if self.keeps_d_t else None,
+            m_metrics={**{f"m_{k}": m_metrics[k] for k in
+                          ("train_loss", "holdout_loss", "holdout_nonzero_loss",
+                           "holdout_target_var")},
+                       "d_t_samples": (d_t.reward.size if d_t_valid is None
+                                       else jnp.sum(d_t_valid)).astype(jnp.float32),
+                       "d_t_dropped": dropped.astype(jnp.float32)},
         )
 
     def record(self, mstate: ARTState, traj: ppo.Transition, last_obs=None) -> ARTState:
@@ -299,9 +326,9 @@ class ART(FixedTeacher):
         d_s = d_s._replace(reward=self._targets(d_s.reward))
         data = jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]),
                             mstate.d_t, d_s)
-        valid = jnp.concatenate([
-            jnp.ones(mstate.d_t.reward.shape, bool), reward_model.buffer_valid(mstate.buffer)
-        ])
+        d_t_valid = (jnp.ones(mstate.d_t.reward.shape, bool) if mstate.d_t_valid is None
+                     else mstate.d_t_valid)
+        valid = jnp.concatenate([d_t_valid, reward_model.buffer_valid(mstate.buffer)])
         return data, valid
 
     def adaptation_params(self, env_params):

@@ -39,15 +39,17 @@ LABELS = {
 SAME_RUN = {"random": "no_advice"}
 
 
-def method_config(base: C.RunConfig, method: str, out: Path) -> C.RunConfig:
+def method_config(base: C.RunConfig, method: str, out: Path,
+                  variant_overrides: dict | None = None) -> C.RunConfig:
     """`method`'s config in the compare directory `out`; a variant (`variants.VARIANTS`)
-    is its method with the variant's overrides for the env, under its own name."""
+    is its method with the variant's overrides for the env (then `variant_overrides`, a
+    scale's cost cuts), under its own name."""
     if method in variants.VARIANTS:
         plain, ingredient = variants.VARIANTS[method]
         if not variants.has(base.env, ingredient):
             raise C.ConfigError(f"--methods: {method} does not exist for {base.env}")
-        cfg = C.override(replace(base, method=plain, out=str(out / method)),
-                         variants.overrides(base.env, ingredient))
+        changes = {**variants.overrides(base.env, ingredient), **(variant_overrides or {})}
+        cfg = C.override(replace(base, method=plain, out=str(out / method)), changes)
         return C.validate(cfg)
     return C.validate(replace(base, method=method, out=str(out / method)))
 
@@ -76,16 +78,17 @@ def _link_same_run(out: Path, method: str, log=print) -> None:
     log(f"[{method}] is the {target} run (same trainer, same seeds): {link} -> {target}/")
 
 
-def run_methods(base: C.RunConfig, methods: list[str], out: Path, log=print) -> None:
+def run_methods(base: C.RunConfig, methods: list[str], out: Path, log=print,
+                variant_overrides: dict | None = None) -> None:
     """Train each method (skipping finished runs, resuming stopped ones); a method of
-    `SAME_RUN` trains its twin and links to it."""
+    `SAME_RUN` trains its twin and links to it. `variant_overrides`: `method_config`'s."""
 
     for m in methods:
         if m in SAME_RUN:
-            run_methods(base, [SAME_RUN[m]], out, log)
+            run_methods(base, [SAME_RUN[m]], out, log, variant_overrides)
             _link_same_run(out, m, log)
             continue
-        cfg = method_config(base, m, out)
+        cfg = method_config(base, m, out, variant_overrides)
         run_dir = Path(cfg.out)
         done = teachers.is_complete(run_dir)
         _check_same_config(cfg, run_dir, finished=done)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from artjax.paper import aggregate, plots
+from artjax.paper import aggregate, diagnosis, plots
 
 ENVS = ("usar", "pacman", "skiing", "navigation")
 # (env, figure stem, what it shows); the table of the same stem is OUT/ENV/STEM.md
@@ -107,6 +107,49 @@ def _adaptation_claims(env: str, table: dict | None) -> list[tuple[str, str, str
                      "holds if the non-adaptive AUC CI is entirely below"))
     return rows
 
+def hinges(out: Path) -> list[str]:
+    """One sentence per adapting line that fails a claim of `_adaptation_claims`, naming
+    the ingredient it hinges on (`diagnosis.hinge`)."""
+    sentences = []
+    for env in ENVS:
+        table = _four_methods(out, env)
+        if table is None:
+            continue
+        diags = table.get("adaptation_diagnostics", {})
+        for method, label, non_method in ADAPTING:
+            d = diags.get(method) or []
+            if method not in table.get("methods", {}) or not d:
+                continue
+            worse = _below(d[-1]["teacher_target_return_after"],
+                           d[0]["teacher_target_return_before"])
+            non = _auc(table, non_method if non_method in table["methods"] else "non_adaptive")
+            s = diagnosis.hinge(label, d, worse, _below(non, _auc(table, method)))
+            if s:
+                sentences.append(f"{env}: {s}")
+    return sentences
+
+
+def _after_advice_claim(out: Path) -> tuple[str, str, str, str] | None:
+    """Navigation (appendix C): once the non-adaptive teacher stops advising, its student
+    recovers to no advice's level."""
+    table = _four_methods(out, "navigation")
+    cfg = _load(out / "navigation" / "non_adaptive" / "config.json")
+    if table is None or cfg is None:
+        return None
+    claim = ("navigation: after advice stops, the non-adaptive teacher's student recovers "
+             "to no advice's level (Fig. 11)")
+    rule = "holds unless non-adaptive's final-return CI lies entirely below no advice's"
+    cutoff, total = cfg["advice"]["cutoff"], cfg["total_steps"]
+    if cutoff >= total:
+        return (claim, f"advice lasts the whole run ({total:,} steps)", NA, rule)
+    non, none = (table["methods"].get(m, {}).get("final") for m in ("non_adaptive",
+                                                                    "no_advice"))
+    return (claim, f"final return non-adaptive {_fmt_stat(non)}, no advice {_fmt_stat(none)} "
+            f"(advice stops at {cutoff:,} of {total:,} steps)",
+            NOT_RUN if non is None or none is None else (FAILS if _below(non, none) else HOLDS),
+            rule)
+
+
 def claims(out: Path) -> list[tuple[str, str, str, str]]:
     """`(claim, ours, verdict, rule)` rows."""
     rows = []
@@ -136,6 +179,9 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
                          f"AUC non-adaptive {_fmt_stat(non)}, no advice {_fmt_stat(none)}",
                          verdict, "holds if non-adaptive's AUC CI is entirely below no "
                          "advice's"))
+    after_advice = _after_advice_claim(out)
+    if after_advice:
+        rows.append(after_advice)
     for env in ENVS:
         rows += _adaptation_claims(env, fig3[env])
     for env in ENVS:
@@ -325,6 +371,12 @@ def write(out: Path, scale: str = "cpu", timings: dict | None = None) -> Path:
     parts += ["## Against the paper", "",
               "| claim / reference | ours | verdict | rule |", "|---|---|---|---|"]
     parts += [f"| {c} | {o} | {v} | {r} |" for c, o, v, r in claims(out)]
+    why = hinges(out)
+    if why:
+        parts += ["", "What each failing adaptation claim hinges on, read from the adapting "
+                  "teacher's diagnostics (`artjax/paper/diagnosis.py`; "
+                  "`benchmarks/art_ablation.py` separates the authors' ingredients one by "
+                  "one):", ""] + [f"- {s}" for s in why]
     parts += ["", "## Aggregate over environments", "",
               "Each method's area under the return curve, normalised per env (no advice = 0, "
               "the ideal teacher's return = 1), pooled over envs and seeds: interquartile mean "

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from artjax import config as C
-from artjax.paper import compare, reference, report, rubble_sweep, table_d
+from artjax.paper import compare, reference, report, rubble_sweep, table_d, variants
 from artjax.paper.scales import Scale, base_config
 from artjax.run import progress, teachers
 from artjax.run.errors import RunError
@@ -40,13 +40,23 @@ def _same(envs: tuple[str, ...], methods, figure: str, advice: str) -> tuple[Com
     return tuple(Comparison(e, methods, figure, advice, figure) for e in envs)
 
 
-# Fig. 3/4: the four methods; Fig. 5: the transfer baselines; Fig. 11: navigation (left:
-# the four methods, right: the baselines); Fig. 12: the joint-data reward model.
+def with_authors(env: str, methods: tuple[str, ...]) -> tuple[str, ...]:
+    """`methods` and, where the authors shipped the env's teachers, ART's authors' variant
+    with its non-adaptive twin (the same teacher)."""
+    extra = tuple(v for v in variants.VARIANTS if variants.has(env, variants.VARIANTS[v][1]))
+    return methods + extra
+
+
+# Fig. 3/4: the four methods and the authors' variant of ART; Fig. 5: the transfer
+# baselines; Fig. 11: navigation (left: as Fig. 3, right: the baselines); Fig. 12: the
+# joint-data reward model.
 COMPARE_PARTS: dict[str, tuple[Comparison, ...]] = {
-    "fig11": (Comparison("navigation", FOUR, "fig11", "fig11_advice", "fig11"),
+    "fig11": (Comparison("navigation", with_authors("navigation", FOUR), "fig11",
+                         "fig11_advice", "fig11"),
               Comparison("navigation", BASELINES, "fig11_baselines", "fig11_baselines_advice",
                          "fig11_baselines")),
-    "fig3": _same(("usar", "pacman", "skiing"), FOUR, "fig3", "fig4"),
+    "fig3": tuple(Comparison(e, with_authors(e, FOUR), "fig3", "fig4", "fig3")
+                  for e in ("usar", "pacman", "skiing")),
     "fig5": _same(("usar", "pacman", "skiing"), BASELINES, "fig5", "fig5_advice"),
     "fig12": _same(("usar", "pacman", "navigation", "skiing"), JOINT, "fig12", "fig12_advice"),
 }
@@ -60,7 +70,8 @@ def run_comparison(part: str, c: Comparison, scale: Scale, out: Path, log=print)
     log(f"[{part}] {c.env}: {', '.join(c.methods)}, {base.seeds} seeds x "
         f"{base.total_steps:,} steps")
     compare.run_methods(C.validate(base), list(c.methods), where,
-                        log=lambda s: log(f"[{part}/{c.env}] {s}"))
+                        log=lambda s: log(f"[{part}/{c.env}] {s}"),
+                        variant_overrides=scale.budget(c.env).variant_overrides)
     compare.report(base, list(c.methods), where, episodes=scale.episodes_of(c.env),
                    figure=c.figure, advice_figure=c.advice_figure, table=c.table)
 

@@ -24,6 +24,9 @@ class EnvBudget:
     seeds: int | None = None
     episodes: int | None = None  # teachers' evaluation episodes in the figure tables
     overrides: dict[str, Any] = field(default_factory=dict)  # dotted RunConfig fields
+    # dotted fields for the authors' variants only (`variants.VARIANTS`), where their costs
+    # need scaling at this scale
+    variant_overrides: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -78,15 +81,22 @@ def base_config(scale: Scale, env: str, where: Path) -> C.RunConfig:
 #   half the authors' 41,920 steps; one device (the emulators live in one process).
 # - USAR 10 rubble (ADS 5e-7 to 0 at 1M, three adaptations of TTI 150 from 100k), at 300k
 #   steps x 20 members: advice to 0 at 240k, one adaptation (at 106k) of TTI 25.
+# - Navigation: 450k student steps, advice to the preset's cut-off at 300k, so that the
+#   paper's claim about the students after advice stops can show. The authors' variant
+#   (their CNN teacher: about 3.5 s per teacher PPO iteration here) adapts with TTI 100
+#   instead of 500.
+# - USAR's authors' variant: their shipped M is not refit on D_T + D_S after each E (the
+#   refit of their CNN M costs tens of minutes a run here; at lr 1e-5 it moves M little).
 # - Pacman: 300k student steps, 1M-step teachers.
 # - Teachers' evaluations 100 episodes, Skiing's 30 (1500-step episodes on the emulators);
 #   the authors' policies 50 episodes each.
 CPU = Scale(
     episodes=100, seeds=5, devices=2, reference_episodes=50, sweep_episodes=1000,
     envs={
-        "navigation": EnvBudget(300_000),
+        "navigation": EnvBudget(450_000, variant_overrides={"adapt.iterations": 100}),
         "usar": EnvBudget(1_000_000, 3_000_000, overrides={
-            "advice.cutoff": 800_000, "advice.adr": 0.9999976, "adapt.iterations": 35}),
+            "advice.cutoff": 800_000, "advice.adr": 0.9999976, "adapt.iterations": 35},
+            variant_overrides={"reward_model.refit_m": False}),
         "pacman": EnvBudget(300_000, 1_000_000),
         "skiing": EnvBudget(100_000, 200_000, seeds=2, episodes=30, overrides={
             "advice.burn_in": 15_000, "advice.adr": 0.99997109, "advice.cutoff": 83_000,
@@ -102,8 +112,9 @@ CPU = Scale(
 CPU_LONG = Scale(
     episodes=200, seeds=5, devices=2, reference_episodes=100, sweep_episodes=1000,
     envs={
-        "navigation": EnvBudget(300_000),
-        "usar": EnvBudget(1_500_000, 3_000_000, overrides={"adapt.iterations": 50}),
+        "navigation": EnvBudget(450_000, variant_overrides={"adapt.iterations": 200}),
+        "usar": EnvBudget(1_500_000, 3_000_000, overrides={"adapt.iterations": 50},
+                          variant_overrides={"reward_model.refit_m": False}),
         "pacman": EnvBudget(300_000, 1_000_000),
         "skiing": EnvBudget(150_000, 250_000, seeds=2, overrides={
             "advice.burn_in": 15_000, "advice.adr": 0.999982, "advice.cutoff": 125_000,

@@ -64,3 +64,88 @@ def test_the_report_judges_each_adapting_line_by_its_teacher_and_student():
         report.HOLDS
     assert rows[f"{variant}'s student beats the non-adaptive teacher's"] == report.HOLDS
     assert report._adaptation_claims("usar", None) == []
+
+
+def _diag(before, after, spurious=(0.0, 0.0, 0.0), m=0.0, e=0.0, kl=0.1):
+    return [{"teacher_target_return_before": _stat(*before),
+             "teacher_target_return_after": _stat(*after),
+             "spurious_reward": _stat(*spurious), "spurious_reward_m": _stat(m, m, m),
+             "spurious_reward_e": _stat(e, e, e), "teacher_kl_from_start": _stat(kl, kl, kl)}]
+
+
+def test_each_failing_adaptation_names_the_ingredient_it_hinges_on():
+    from artjax.paper import diagnosis
+
+    farms = _diag((0.98, 0.97, 0.99), (0.4, 0.36, 0.48), (10.9, 9.1, 12.7), m=21.0, e=-10.1)
+    assert "reward model, whose M pays" in diagnosis.hinge("ART", farms, True, False)
+    e_farms = _diag((0.9, 0.8, 1.0), (0.3, 0.2, 0.4), (2.0, 1.0, 3.0), m=-0.5, e=2.5)
+    assert "whose E pays" in diagnosis.hinge("ART", e_farms, True, False)
+    misses = _diag((0.9, 0.8, 1.0), (0.3, 0.2, 0.4), (0.0, -0.1, 0.1))
+    assert "false negatives" in diagnosis.hinge("ART", misses, True, False)
+    blind = _diag((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.47, 0.2, 0.8), kl=1.24)
+    assert "the source teacher, which never reaches" in diagnosis.hinge("ART", blind, False,
+                                                                        False)
+    drifts = _diag((0.5, 0.4, 0.6), (0.45, 0.3, 0.6), kl=2.0)
+    assert "hinges on the adaptation" in diagnosis.hinge("ART", drifts, False, False)
+    late = _diag((0.1, 0.05, 0.15), (0.6, 0.3, 0.8))
+    assert "hinges on the schedule" in diagnosis.hinge("ART", late, False, False)
+    assert diagnosis.hinge("ART", late, False, True) is None  # both claims hold
+    assert diagnosis.hinge("ART", [], True, False) is None  # nothing ran
+
+
+def _write_table(out, env, methods, diagnostics=None, name="fig3.json"):
+    import json
+
+    (out / env).mkdir(parents=True, exist_ok=True)
+    table = {"methods": {m: {"auc": a, "final": f} for m, (a, f) in methods.items()},
+             "adaptation_diagnostics": diagnostics or {}}
+    (out / env / name).write_text(json.dumps(table))
+
+
+def test_the_report_states_the_hinges_and_the_claim_after_advice_stops(tmp_path):
+    import json
+
+    from artjax.paper import report
+
+    farms = _diag((0.98, 0.97, 0.99), (0.4, 0.36, 0.48), (10.9, 9.1, 12.7), m=21.0, e=-10.1)
+    holds = _diag((0.98, 0.97, 0.99), (0.94, 0.86, 1.0))
+    _write_table(tmp_path, "usar", {
+        "art": (_stat(0.79, 0.78, 0.80), None), "non_adaptive": (_stat(0.94, 0.93, 0.94), None),
+        "art_authors": (_stat(0.95, 0.94, 0.96), None),
+        "non_adaptive_authors": (_stat(0.90, 0.89, 0.91), None)},
+        {"art": farms, "art_authors": holds})
+    why = report.hinges(tmp_path)
+    assert len(why) == 1 and why[0].startswith("usar: ART's teacher goes 0.980")
+    assert "reward model" in why[0]
+    # navigation: the claim needs steps after the cut-off
+    nav = {"non_adaptive": (_stat(0.5, 0.4, 0.6), _stat(0.85, 0.80, 0.88)),
+           "no_advice": (_stat(0.89, 0.88, 0.90), _stat(0.90, 0.89, 0.91))}
+    _write_table(tmp_path, "navigation", nav, name="fig11.json")
+    (tmp_path / "navigation" / "non_adaptive").mkdir()
+    config = tmp_path / "navigation" / "non_adaptive" / "config.json"
+    config.write_text(json.dumps({"advice": {"cutoff": 300_000}, "total_steps": 300_000}))
+    claim = report._after_advice_claim(tmp_path)
+    assert claim[2] == report.NA and "whole run" in claim[1]
+    config.write_text(json.dumps({"advice": {"cutoff": 300_000}, "total_steps": 450_000}))
+    assert report._after_advice_claim(tmp_path)[2] == report.FAILS  # 0.88 < 0.89
+    nav["non_adaptive"] = (_stat(0.5, 0.4, 0.6), _stat(0.90, 0.88, 0.92))
+    _write_table(tmp_path, "navigation", nav, name="fig11.json")
+    assert report._after_advice_claim(tmp_path)[2] == report.HOLDS
+
+
+def test_reproduce_runs_the_authors_variant_where_they_shipped_teachers(tmp_path):
+    from artjax.paper import reproduce, scales
+
+    by_env = {c.env: c.methods for part in ("fig3", "fig11")
+              for c in reproduce.COMPARE_PARTS[part] if c.figure in ("fig3", "fig11")}
+    for env in ("usar", "pacman", "navigation"):
+        assert by_env[env][-2:] == ("art_authors", "non_adaptive_authors"), env
+    assert "art_authors" not in by_env["skiing"]
+    # the scale's cost cuts apply to the variants only, on top of the variant's overrides
+    cuts = scales.CPU.budget("navigation").variant_overrides
+    assert cuts == {"adapt.iterations": 100}
+    base = scales.base_config(scales.CPU, "navigation", tmp_path)
+    assert base.total_steps > base.advice.cutoff  # the students go on after advice stops
+    variant = compare.method_config(base, "art_authors", tmp_path, cuts)
+    assert variant.adapt.iterations == 100 and variant.reward_model.recipe == "authors"
+    assert compare.method_config(base, "art", tmp_path, cuts).adapt.iterations == 500
