@@ -180,8 +180,8 @@ class ART(FixedTeacher):
             m_metrics={**{f"m_{k}": m_metrics[k] for k in
                           ("train_loss", "holdout_loss", "holdout_nonzero_loss",
                            "holdout_target_var")},
-                       "d_t_samples": (d_t.reward.size if d_t_valid is None
-                                       else jnp.sum(d_t_valid)).astype(jnp.float32),
+                       "d_t_samples": (jnp.float32(d_t.reward.size) if d_t_valid is None
+                                       else jnp.sum(d_t_valid).astype(jnp.float32)),
                        "d_t_dropped": dropped.astype(jnp.float32)},
         )
 
