@@ -203,6 +203,7 @@ def fit(
     loss_weights: LossWeights | None = None,
     epochs: int | None = None,
     lr: float | None = None,
+    block: int = 0,
 ) -> tuple[Any, dict[str, jax.Array]]:
     """Regress `net(obs, action)` onto `targets` (default: the rewards) by Adam minibatches.
 
@@ -217,7 +218,8 @@ def fit(
     `nonzero_weight` and the held-out non-zero/zero split. For E pass the student's rewards:
     its targets r - M(s, a) are almost never exactly 0, the rewards are. `loss_weights`
     adds the rounding-aware weights (`rounding_weights`, in the targets' own units) to every
-    valid sample's; `epochs` and `lr` override `cfg.epochs` and `cfg.lr`.
+    valid sample's; `epochs` and `lr` override `cfg.epochs` and `cfg.lr`; `block`
+    scores the held-out part in blocks (`predict`).
     """
     epochs = cfg.epochs if epochs is None else epochs
     lr = cfg.lr if lr is None else lr
@@ -289,7 +291,8 @@ def fit(
     # Held-out scores with the final parameters.
     h_target = targets[holdout_idx]
     h_valid = valid[holdout_idx]
-    h_pred = net.apply(params, samples.obs[holdout_idx], samples.action[holdout_idx])
+    h_pred = predict(net, params, samples.obs[holdout_idx], samples.action[holdout_idx],
+                     block)
     h_nonzero = jnp.abs(rewards[holdout_idx]) > NONZERO_EPS
     h_count = jnp.sum(h_valid)
     h_mean = jnp.sum(jnp.where(h_valid, h_target, 0.0)) / jnp.maximum(h_count, 1)
@@ -305,13 +308,23 @@ def fit(
     return params, {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
 
 
+def predict(net, params: Any, obs: jax.Array, action: jax.Array, block: int = 0) -> jax.Array:
+    """`net.apply(params, obs, action)` over a leading sample axis, `block` samples at a
+    time (`lax.map`) where `block` > 0 and smaller than the batch: a convolutional M over
+    all of D_T or D_S at once holds every sample's activations (tens of GB for USAR's)."""
+    if not block or obs.shape[0] <= block:
+        return net.apply(params, obs, action)
+    one = lambda x: net.apply(params, x[0][None], x[1][None])[0]  # noqa: E731
+    return jax.lax.map(one, (obs, action), batch_size=block)
+
+
 def scores(net, params: Any, samples: Samples, valid: jax.Array | None = None,
-           rewards: jax.Array | None = None) -> dict[str, jax.Array]:
+           rewards: jax.Array | None = None, block: int = 0) -> dict[str, jax.Array]:
     """`fit`'s metrics for a model that is not fit (a pretrained M): every valid sample
-    counts as held out, and the training loss is the same MSE."""
+    counts as held out, and the training loss is the same MSE (`predict` by `block`)."""
     valid = jnp.ones(samples.reward.shape, bool) if valid is None else valid
     rewards = samples.reward if rewards is None else rewards
-    pred = net.apply(params, samples.obs, samples.action)
+    pred = predict(net, params, samples.obs, samples.action, block)
     target = samples.reward
     nonzero = jnp.abs(rewards) > NONZERO_EPS
     count = jnp.sum(valid)

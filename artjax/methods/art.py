@@ -87,6 +87,8 @@ class ART(FixedTeacher):
                 raise ConfigError(f"reward_model.pretrained: {rm.pretrained!r} is the authors' "
                                   f"{spec['env']} model, not {config.env}'s")
         self.e_sign = -1.0 if rm.error_target == "m_minus_r" else 1.0
+        # The authors' CNN M scores whole datasets in blocks (`reward_model.predict`).
+        self.m_block = 2048 if self.m_pretrained is not None else 0
         # D_T built as the authors built theirs (`source_data`), pure JAX envs only.
         self.authors_d_t = bool(rm.random_steps or rm.near_misses
                                 or rm.teacher_samples != "all")
@@ -159,7 +161,8 @@ class ART(FixedTeacher):
             d_t_valid, dropped = None, jnp.int32(0)
         if self.m_pretrained is not None:  # the authors' M as shipped, scored on D_T
             m_params = self.m_pretrained
-            m_metrics = reward_model.scores(self.m_net, m_params, d_t, d_t_valid)
+            m_metrics = reward_model.scores(self.m_net, m_params, d_t, d_t_valid,
+                                            block=self.m_block)
         else:
             m_params = reward_model.init_params(self.m_net, k_m, d_t.obs[:1])
             m_params, m_metrics = reward_model.fit(self.m_net, m_params, d_t, d_t_valid,
@@ -294,7 +297,8 @@ class ART(FixedTeacher):
         data = reward_model.buffer_samples(mstate.buffer)
         data = data._replace(reward=self._targets(data.reward))
         valid = reward_model.buffer_valid(mstate.buffer)
-        m_pred = self.model(mstate, data.obs, data.action)
+        m_pred = reward_model.predict(self.m_net, mstate.m_params, data.obs, data.action,
+                                      self.m_block)
         residual = data.reward - m_pred
         w = valid.astype(jnp.float32)
         m_on_student = jnp.sum(w * residual**2) / jnp.maximum(w.sum(), 1.0)
@@ -311,7 +315,7 @@ class ART(FixedTeacher):
             m_params, _ = reward_model.fit(
                 self.m_net, mstate.m_params, joint, joint_valid,
                 jax.random.fold_in(mstate.e_key, 1), rm, loss_weights=rm.m_loss,
-                epochs=rm.refit_epochs, lr=rm.refit_lr)
+                epochs=rm.refit_epochs, lr=rm.refit_lr, block=self.m_block)
             mstate = mstate.replace(m_params=m_params)
         return mstate, {
             "e_train_loss": e_metrics["train_loss"],
@@ -397,10 +401,12 @@ class ARTJoint(ART):
         rm = self.config.reward_model
         data, valid = self.joint_samples(mstate)
         m_params, m = reward_model.fit(self.m_net, mstate.m_params, data, valid,
-                                       mstate.e_key, rm, loss_weights=rm.m_loss)
+                                       mstate.e_key, rm, loss_weights=rm.m_loss,
+                                       block=self.m_block)
         d_s = reward_model.buffer_samples(mstate.buffer)
         w = reward_model.buffer_valid(mstate.buffer).astype(jnp.float32)
-        err = self._targets(d_s.reward) - self.m_net.apply(m_params, d_s.obs, d_s.action)
+        err = self._targets(d_s.reward) - reward_model.predict(
+            self.m_net, m_params, d_s.obs, d_s.action, self.m_block)
         return mstate.replace(m_params=m_params), {
             "e_train_loss": m["train_loss"],
             "e_holdout_loss": m["holdout_loss"],

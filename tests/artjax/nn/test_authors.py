@@ -10,7 +10,7 @@ import pytest
 from flax import struct
 
 import envs
-from artjax import authors_files, ppo, presets
+from artjax import authors_files, ppo, presets, reward_model
 from artjax import config as C
 from artjax.nn.authors import authors_reward_model
 from artjax.paper import authors_teachers
@@ -43,6 +43,15 @@ def test_a_shipped_reward_model_gives_its_test_vectors(name):
     two = jax.jit(net.apply)(params, jnp.asarray(np.stack([obs, obs])),
                              jnp.asarray(np.stack([tv["action"]] * 2), jnp.int32))
     np.testing.assert_allclose(two[1], got, rtol=1e-6)
+    # in blocks (`reward_model.predict`, how ART scores D_T and D_S with it): the test
+    # vectors again, within the JSON's tolerance (the convolutions' rounding follows the
+    # batch size), in their order
+    many = jnp.asarray(np.concatenate([obs] * 3))
+    actions = jnp.asarray(np.concatenate([tv["action"]] * 3), jnp.int32)
+    blocked = np.asarray(jax.jit(lambda o, a: reward_model.predict(net, params, o, a,
+                                                                   block=5))(many, actions))
+    want3 = np.concatenate([want] * 3)
+    assert np.all(np.abs(blocked - want3) <= 1e-5 + 1e-4 * np.abs(want3)), (blocked, want3)
 
 
 @struct.dataclass
