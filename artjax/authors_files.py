@@ -1,13 +1,15 @@
 """The authors' shipped files: their teacher policies and reward models as plain float32
 arrays (`NAME.npz`) with a JSON spec each (`NAME.json`: provenance, the layers to run,
-test vectors), found in `shared/data/authors-teachers/` and
-`shared/data/authors-reward-models/` above the checkout, or where `ARTJAX_AUTHORS_TEACHERS`
-and `ARTJAX_AUTHORS_REWARD_MODELS` point."""
+test vectors), shipped in the package (`artjax/data/authors-teachers/`,
+`artjax/data/authors-reward-models/`, provenance in `artjax/data/README.md`) so a bare
+install has them; `ARTJAX_AUTHORS_TEACHERS` and `ARTJAX_AUTHORS_REWARD_MODELS` point
+elsewhere."""
 
 from __future__ import annotations
 
 import json
 import os
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -26,17 +28,12 @@ PREFIX = "authors:"  # `--teacher authors:NAME`: a shipped policy as the teacher
 
 
 def default_dir(kind: str = TEACHERS) -> Path:
-    """`shared/data/KIND` in the nearest folder above this file that has one (or the folder
-    the kind's environment variable names)."""
+    """The folder the kind's environment variable names, else the package's own copy
+    (`artjax/data/KIND`)."""
     env = os.environ.get(ENV_VARS[kind])
     if env:
         return Path(env)
-    here = Path(__file__).resolve()
-    for parent in here.parents:
-        cand = parent / "shared" / "data" / kind
-        if cand.is_dir():
-            return cand
-    return here.parents[2] / "shared" / "data" / kind
+    return Path(str(resources.files("artjax") / "data" / kind))
 
 
 def names(kind: str = TEACHERS, directory: str | Path | None = None) -> list[str]:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -370,6 +372,7 @@ def teacher_task(cfg: RunConfig) -> str:
 def validate(cfg: RunConfig) -> RunConfig:
     """Raise ConfigError naming the bad field and the fix; return cfg unchanged otherwise."""
 
+    check_types(cfg)
     if cfg.env not in envs.names():
         raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {', '.join(envs.names())}")
     tasks = envs.make(cfg.env).task_names()
@@ -408,6 +411,62 @@ def validate(cfg: RunConfig) -> RunConfig:
     _validate_adapt(cfg)
     _validate_baselines(cfg)
     return cfg
+
+
+def check_types(cfg, prefix: str = "") -> None:
+    """Every field of `cfg` (a config dataclass, recursively) has its annotated type: floats
+    finite numbers, integers whole numbers, bools bools, tuples of their element type, so a
+    malformed value is one ConfigError naming the field rather than a traceback later."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):
+        value, name = getattr(cfg, f.name), prefix + f.name
+        if is_dataclass(value):
+            check_types(value, name + ".")
+            continue
+        problem = _type_problem(hints[f.name], value)
+        if problem:
+            raise ConfigError(f"{name}: {problem}, got {value!r}")
+
+
+def _type_problem(hint, value) -> str:
+    """Why `value` is not of type `hint` ("" if it is)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        example = _example(hint)
+        if not isinstance(value, tuple):
+            return f"expected a list such as {example}"
+        items = (zip(args, value, strict=False) if args[-1] is not Ellipsis
+                 else ((args[0], v) for v in value))
+        if args[-1] is not Ellipsis and len(value) != len(args):
+            return f"expected a list of {len(args)} values such as {example}"
+        for h, v in items:
+            if _type_problem(h, v):
+                return f"expected a list such as {example}"
+        return ""
+    if hint is bool:
+        return "" if isinstance(value, bool) else "expected true or false"
+    if hint is int:
+        return "" if isinstance(value, int) and not isinstance(value, bool) else \
+            "expected a whole number"
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return "expected a number"
+        return "" if math.isfinite(value) else "expected a finite number"
+    if hint is str:
+        return "" if isinstance(value, str) else "expected a string"
+    return ""
+
+
+def _example(hint) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is tuple:
+        if args and args[-1] is Ellipsis:
+            if typing.get_origin(args[0]) is tuple:  # a schedule of (step, value) pairs
+                return "[[0, 0.001], [100000, 0.0001]]"
+            inner = _example(args[0])
+            return f"[{inner}, {inner}]"
+        return "[" + ", ".join(_example(a) for a in args) + "]"
+    return {int: "64", float: "0.001", str: '"name"', bool: "true"}.get(hint, "?")
 
 
 def _validate_advice(cfg: AdviceConfig, prefix: str = "advice.") -> None:
@@ -640,10 +699,28 @@ def _coerce(name: str, default: Any, value: Any):
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
             return value.lower() in ("true", "1")
         raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    if kind is int:  # a whole number: 2.5, inf and nan are errors, never truncated
+        if isinstance(value, bool):
+            raise ConfigError(f"{name}: expected a whole number, got {value!r}")
+        if isinstance(value, int):
+            return value
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = math.nan
+        if not math.isfinite(number) or not number.is_integer():
+            raise ConfigError(f"{name}: expected a whole number, got {value!r}")
+        return int(number)
+    if kind is float:
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}: expected a number, got {value!r}") from None
+        if isinstance(value, bool) or not math.isfinite(number):
+            raise ConfigError(f"{name}: expected a finite number, got {value!r}")
+        return number
     try:
-        if kind is int and isinstance(value, float) and not value.is_integer():
-            raise ValueError
-        return kind(float(value)) if kind is int else kind(value)
+        return kind(value)
     except (TypeError, ValueError):
         raise ConfigError(f"{name}: expected {kind.__name__}, got {value!r}") from None
 
@@ -657,13 +734,41 @@ def save(cfg: RunConfig, path: str | Path) -> None:
 
 
 def load(path: str | Path) -> RunConfig:
+    """The config of a JSON file. A run's own `config.json` gets `out` = the folder that
+    holds it, so a run directory works wherever it has been moved (the `out` recorded at
+    its start names where it was then)."""
+    data = read_json(path)
+    if Path(path).name == RUN_CONFIG and isinstance(data.get("out"), str):
+        data = {**data, "out": str(Path(path).parent)}
+    return from_dict(data)
+
+
+RUN_CONFIG = "config.json"  # a run directory's own config
+
+
+def read_json(path: str | Path) -> dict:
+    """The JSON object of a config file (ConfigError if missing, malformed or not a mapping)."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"config file {path} is not valid JSON: {e}") from None
-    return from_dict(data)
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a mapping of fields, got "
+                          f"{type(data).__name__}")
+    return data
+
+
+def flatten(data: dict, prefix: str = "") -> dict[str, Any]:
+    """`{"ppo": {"lr": 1e-3}}` -> `{"ppo.lr": 1e-3}` (the keys `override` takes)."""
+    out = {}
+    for k, v in data.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
 
 
 def override(cfg: RunConfig, dotted: dict[str, Any]) -> RunConfig:
@@ -678,10 +783,15 @@ def override(cfg: RunConfig, dotted: dict[str, Any]) -> RunConfig:
             node = node[part]
         if parts[-1] not in node:
             raise ConfigError(f"{key}: unknown field; known: {', '.join(node)}")
+        if isinstance(node[parts[-1]], dict):
+            raise ConfigError(f"{key}: a group of fields, not a value; set its fields "
+                              f"({', '.join(key + '.' + k for k in node[parts[-1]])})")
         if isinstance(node[parts[-1]], tuple | list) and isinstance(value, str):
             try:
                 value = json.loads(value.replace("(", "[").replace(")", "]"))
             except json.JSONDecodeError:  # a comma-separated list of names: a,b,c
+                if any(c in value for c in "[]()"):
+                    raise ConfigError(f"{key}: not a well-formed list: {value!r}") from None
                 value = [v.strip() for v in value.split(",") if v.strip()]
         node[parts[-1]] = value
     return from_dict(data)

@@ -127,6 +127,14 @@ class AlePoolError(RuntimeError):
     """An emulator worker failed (raised, died or timed out); the pool is closed."""
 
 
+class InvalidActionError(ValueError):
+    """A step asked for an action outside the game's action set; nothing was emulated and
+    the pool stays usable."""
+
+
+INVALID_ACTION = -2  # the frame value of an agent action out of range (envs.skiing)
+
+
 class StaleStateError(RuntimeError):
     """A host-backed env state was stepped out of sequence (branched, stale or recycled)."""
 
@@ -194,6 +202,7 @@ class AlePool:
         timeout_s: float = 60.0,
         name: str = "skiing",
         inline: bool = False,
+        num_actions: int | None = None,
     ):
         if int(num_workers) < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
@@ -203,6 +212,9 @@ class AlePool:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         require_ale(name)
         self.name = name
+        # The game's action count (its minimal set), if known: frame actions are checked
+        # against it before any emulator runs, so a bad action never closes the pool.
+        self.num_actions = None if num_actions is None else int(num_actions)
         self.num_workers = int(num_workers)
         self.capacity = int(max_emulators)
         self.timeout_s = float(timeout_s)
@@ -473,6 +485,7 @@ class AlePool:
             n = slots.size
             seq = np.asarray(seq).reshape(-1)
             frame_actions = np.asarray(frame_actions).reshape(n, -1)
+            self._check_actions(frame_actions)
             v = self._v
             call = self.host_calls + 1
             workers, idx = self._validate(slots, seq, call)
@@ -504,6 +517,22 @@ class AlePool:
                 self._send(w, _step_msg(group))
             self.host_seconds += time.perf_counter() - start
             return ticket
+
+    def _check_actions(self, frame_actions: np.ndarray) -> None:
+        """InvalidActionError, before anything is sent, for a frame action out of range
+        (-1 ends a row; `INVALID_ACTION` marks an agent action the env found out of range)."""
+        top = self.num_actions if self.num_actions is not None else 128  # the int8 row
+        bad = (frame_actions < -1) | (frame_actions >= top)
+        if not bad.any():
+            return
+        value = int(frame_actions[bad][0])
+        known = (f"0..{self.num_actions - 1}" if self.num_actions is not None else "0..127")
+        what = ("an agent action outside the action set" if value == INVALID_ACTION
+                else f"frame action {value}")
+        raise InvalidActionError(
+            f"env {self.name!r}: {what} (valid actions: {known}); the step was refused, "
+            "nothing was emulated and the pool is still usable"
+        )
 
     def _collect(self, ticket: int, slots, out: np.ndarray | None) -> None:
         """Wait for the step `ticket` of `slots` (as submitted) and write its RAM and

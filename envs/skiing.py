@@ -301,7 +301,7 @@ class Skiing(Environment):
             )
         self.max_frameskip = int(max_frameskip)
         self.pool = ale_pool.AlePool(num_workers, max_emulators, timeout_s, name=name,
-                                     inline=bool(inline))
+                                     inline=bool(inline), num_actions=self.num_actions)
         self.initial_ram = jnp.asarray(_course_start_ram())
         self._initial_obs = observe_ram(self.initial_ram)
         fs = {"max_frameskip": self.max_frameskip}
@@ -352,7 +352,10 @@ class Skiing(Environment):
 
         Frame skip is drawn from [frameskip_min, frameskip_max]; each frame is sticky with
         probability `sticky_prob`, and ALE keeps the previous action on a sticky frame, so
-        the frames before the first non-sticky one repeat the last action.
+        the frames before the first non-sticky one repeat the last action. An action
+        outside 0..2 makes every frame `ale_pool.INVALID_ACTION`, which the host refuses
+        (InvalidActionError: nothing emulated, the pool still usable) rather than emulating
+        no frames or another action.
         """
         f = self.max_frameskip
         k_skip, k_sticky = jax.random.split(key)
@@ -362,7 +365,9 @@ class Skiing(Environment):
         first = jnp.where(jnp.any(fresh), jnp.argmax(fresh), f)
         frames = jnp.arange(f)
         acts = jnp.where(frames >= first, action, state.last_action)
-        return jnp.where(frames < skip, acts, -1).astype(jnp.int32)
+        frames = jnp.where(frames < skip, acts, -1).astype(jnp.int32)
+        valid = (action >= 0) & (action < self.num_actions)
+        return jnp.where(valid, frames, ale_pool.INVALID_ACTION).astype(jnp.int32)
 
     def step_env(self, key, state: SkiingState, action, params):
         frames = self.frame_actions(key, state, action, params)
@@ -424,13 +429,29 @@ class Skiing(Environment):
         emulator restarts inside the next host step rather than in a reset callback here.
         """
         params = self.default_params if params is None else params
+        self.check_action(action)
         key_step, _ = jax.random.split(key)
         return self._auto_reset(params, *self.transition(key_step, state, action, params))
+
+    def check_action(self, action) -> None:
+        """InvalidActionError for a concrete action outside 0..2 (NOOP, RIGHT, LEFT), before
+        anything runs. A traced one is checked on the host instead (`frame_actions`)."""
+        try:
+            a = np.asarray(action)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            return
+        bad = (a < 0) | (a >= self.num_actions)
+        if np.any(bad):
+            raise ale_pool.InvalidActionError(
+                f"env 'skiing': action {a[bad].flat[0]} out of range: Skiing has "
+                f"{self.num_actions} actions (0 NOOP, 1 RIGHT, 2 LEFT); nothing was emulated "
+                "and the env is still usable")
 
     def step_begin(self, key, state: SkiingState, action, params=None):
         """Send the step to the emulators and return at once (`SkiingPending`); the same
         key gives the same frames as `step`."""
         params = self.default_params if params is None else params
+        self.check_action(action)
         key_step, _ = jax.random.split(key)
         frames = self.frame_actions(key_step, state, jnp.asarray(action, jnp.int32), params)
         ticket = ale_pool.pool_submit(

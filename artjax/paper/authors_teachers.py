@@ -1,4 +1,4 @@
-"""The policies the paper's authors shipped, run in JAX from `shared/data/authors-teachers/`.
+"""The policies the paper's authors shipped, run in JAX from `artjax/data/authors-teachers/`.
 
 Each policy is a `NAME.npz` of float32 arrays in torch layouts plus a `NAME.json` that
 lists the layers to run (pad, conv, max-pool, dense). Running them in our environments is a
@@ -18,7 +18,7 @@ from artjax.nn.authors import FLOAT_MIN, policy_input, run_policy_layers
 
 
 def default_dir() -> Path:
-    """`../shared/data/authors-teachers` next to the checkout (or $ARTJAX_AUTHORS_TEACHERS)."""
+    """The package's `artjax/data/authors-teachers` (or $ARTJAX_AUTHORS_TEACHERS)."""
     return authors_files.default_dir(authors_files.TEACHERS)
 
 

@@ -1,11 +1,18 @@
 """A run's checkpoints: orbax snapshots of the vmapped train state (and the host state of
-envs that keep emulators), written to a temporary folder and renamed when complete, with
-`checkpoints/LATEST` replaced atomically after that, so a crash mid-save keeps the previous
-good checkpoint."""
+envs that keep emulators) as `checkpoints/chunk_NNNNNN/`, each with a manifest of its
+files' SHA-256 (`manifests/chunk_NNNNNN.sha256.json`) written last. A checkpoint is
+complete when its manifest exists; resuming takes the newest complete one and checks every
+file against the manifest first, so a crash mid-save falls back to the previous checkpoint
+and a corrupted file is reported as corruption instead of restoring as garbage weights.
+`LATEST` names the newest saved (its mtime dates the run's last save for the caches of
+`artjax.paper`); which checkpoint to restore never depends on it."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -31,12 +38,50 @@ class Checkpoints:
         self._local = jax.process_count() > 1
         self._ckpt = None if self._local else ocp.StandardCheckpointer()
 
-    def latest(self) -> Path | None:
+    def chunks(self) -> list[Path]:
+        """Every checkpoint folder here, complete or not, newest first."""
+        if not self.dir.is_dir():
+            return []
+        return sorted((p for p in self.dir.iterdir() if CHUNK.fullmatch(p.name) and p.is_dir()),
+                      reverse=True)
+
+    @staticmethod
+    def manifest_path(path: Path) -> Path:
+        """The checksum manifest of checkpoint `path` (`manifests/chunk_NNNNNN.sha256.json`)."""
+        return path.parent / "manifests" / (path.name + MANIFEST)
+
+    def is_complete(self, path: Path) -> bool:
+        """Its manifest was written (the last step of a save). A checkpoint written before
+        manifests existed counts if `LATEST` names it."""
+        if self.manifest_path(path).exists():
+            return True
         pointer = self.dir / "LATEST"
-        if not pointer.exists():
-            return None
-        path = self.dir / pointer.read_text().strip()
-        return path if path.exists() else None
+        legacy = not any(self.dir.glob("manifests/chunk_*" + MANIFEST))
+        return legacy and pointer.exists() and pointer.read_text().strip() == path.name
+
+    def latest(self) -> Path | None:
+        """The newest complete checkpoint (None if there is none)."""
+        return next((p for p in self.chunks() if self.is_complete(p)), None)
+
+    def verify(self, path: Path) -> str:
+        """Empty if every file of checkpoint `path` matches its manifest, else what does not."""
+        manifest = self.manifest_path(path)
+        if not manifest.exists():
+            return ""  # a checkpoint from before manifests: nothing to check against
+        try:
+            files = json.loads(manifest.read_text())["files"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            return f"its manifest {manifest.name} is unreadable"
+        for name, digest in files.items():
+            file = self.dir / name
+            if not file.is_file():
+                if file == self.host_path(path):
+                    return (f"no host-state file {name} (the env keeps its emulators on the "
+                            "host and cannot resume without them)")
+                return f"{name} is missing"
+            if _sha256(file) != digest:
+                return f"{name} does not match its checksum"
+        return ""
 
     @staticmethod
     def host_path(path: Path) -> Path:
@@ -54,23 +99,42 @@ class Checkpoints:
         else:
             self._ckpt.save(path, state)
             self._ckpt.wait_until_finished()
+        self.manifest_path(path).unlink(missing_ok=True)
         if host is not None:
             host_lib.save(self.host_path(path), host)
+        previous = self.latest()
+        if previous is not None and not self.manifest_path(previous).exists():
+            self._write_manifest(previous)  # a checkpoint from before manifests: adopt it
+        self._write_manifest(path)  # now the checkpoint is complete
         tmp = self.dir / "LATEST.tmp"
         tmp.write_text(path.name)
         os.replace(tmp, self.dir / "LATEST")
-        old = sorted(p for p in self.dir.glob("chunk_*") if p.is_dir() and p != path)
-        for p in old[: max(0, len(old) - (self.keep - 1))]:
+        older = [p for p in self.chunks() if p != path and p.name < path.name]
+        complete = [p for p in older if self.is_complete(p)]
+        for p in complete[self.keep - 1:] + [p for p in older if p not in complete]:
             shutil.rmtree(p, ignore_errors=True)
-        for f in self.dir.glob("chunk_*.host.npz*"):  # host files whose checkpoint is gone
-            if not (self.dir / f.name.split(".")[0]).is_dir():
-                f.unlink(missing_ok=True)
+        for f in [*self.dir.glob("chunk_*.*"), *self.dir.glob("manifests/chunk_*")]:
+            if f.is_file() and not (self.dir / f.name.split(".")[0]).is_dir():
+                f.unlink(missing_ok=True)  # a host file or manifest whose checkpoint is gone
         return path
+
+    def _write_manifest(self, path: Path) -> None:
+        """The SHA-256 of every file of checkpoint `path` (its host file included), written
+        to a temporary file and renamed."""
+        files = sorted(f for f in path.rglob("*") if f.is_file())
+        if self.host_path(path).exists():
+            files.append(self.host_path(path))
+        manifest = {"chunk": int(path.name.split("_")[1]), "files": {
+            str(f.relative_to(self.dir)): _sha256(f) for f in files}}
+        tmp = self.manifest_path(path).with_suffix(".tmp")
+        tmp.parent.mkdir(exist_ok=True)
+        tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+        os.replace(tmp, self.manifest_path(path))
 
     def restore_host(self, host: host_lib.HostState, state, path: Path | None = None):
         """`state` (restored from checkpoint `path`, default the latest) with its env
         states pointed at fresh emulators loaded from the checkpoint's host-state file."""
-        path = path or self.latest()
+        path = path or self._checked_latest()
         file = self.host_path(path)
         if not file.exists():
             raise RunError(
@@ -88,10 +152,31 @@ class Checkpoints:
                 "start a new run."
             ) from None
 
-    def restore(self, abstract_state, path: Path | None = None):
-        path = path or self.latest()
+    def _checked_latest(self) -> Path:
+        """The newest complete checkpoint, its files checked against their manifest;
+        RunError naming the corruption (and the older checkpoint to fall back to) or the
+        absence of any checkpoint."""
+        path = self.latest()
         if path is None:
+            cut = self.chunks()
+            if cut:
+                raise RunError(
+                    f"no complete checkpoint in {self.dir}: {', '.join(p.name for p in cut)} "
+                    "never finished saving (no manifest); delete them and start the run "
+                    "again (`artjax train --resume` restarts a run that has no checkpoint)")
             raise RunError(f"no checkpoint in {self.dir}: nothing to resume; start a new run")
+        problem = self.verify(path)
+        if problem:
+            older = next((p for p in self.chunks() if p.name < path.name
+                          and self.is_complete(p)), None)
+            fix = (f"delete {path} to resume from the "
+                   f"older complete checkpoint {older.name}" if older is not None else
+                   f"delete {path} and start the run again")
+            raise RunError(f"checkpoint {path} is corrupt: {problem}; {fix}")
+        return path
+
+    def restore(self, abstract_state, path: Path | None = None):
+        path = path or self._checked_latest()
         try:
             if (path / LOCAL_FILE).exists():  # written by one process of several
                 return restore_local(path, abstract_state)
@@ -105,6 +190,16 @@ class Checkpoints:
 
 
 LOCAL_FILE = "state.npz"
+CHUNK = re.compile(r"chunk_\d{6}")  # a checkpoint's folder (orbax's temporary ones differ)
+MANIFEST = ".sha256.json"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_local(path: Path, state) -> None:

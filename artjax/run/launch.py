@@ -21,5 +21,6 @@ def train(cfg: C.RunConfig, resume: bool = False, log=print, progress: bool = Tr
 
 def open_run(run_dir: str | Path, host_state: bool = False):
     """`(cfg, trainer, env, state)` of a finished or stopped run, its teacher loaded from
-    the directory its config names (`runner.load_run`)."""
-    return runner.load_run(run_dir, teachers.load_teacher, host_state=host_state)
+    the directory its config names, found wherever it moved (`teachers.locate`)."""
+    return runner.load_run(run_dir, lambda ref: teachers.load_teacher(
+        teachers.locate(ref, run_dir)), host_state=host_state)

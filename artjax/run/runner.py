@@ -2,18 +2,21 @@
 
 A run directory holds `config.json`, `metrics.jsonl` (one row per seed per update) and
 `checkpoints/` (orbax, the whole vmapped train state: params, optimiser, RNG keys, env
-states, counters). Checkpoints are written by orbax into a temporary folder and renamed
-when complete, and `checkpoints/LATEST` is replaced atomically after that, so a crash
-mid-save keeps the previous good checkpoint. Resuming restores the state and drops metric
-rows past it, so a resumed run ends with the same parameters and metrics as one that was
-never stopped (the chunks are the same pure function of the state).
+states, counters), each complete once its checksum manifest is written
+(`artjax.run.checkpoints`), so a crash mid-save keeps the previous good checkpoint.
+Resuming restores the newest complete checkpoint and drops the metric rows past it (and a
+last line cut short), saying so, so a resumed run ends with the same parameters and
+metrics as one that was never stopped (the chunks are the same pure function of the
+state); rows the checkpoint covers are never dropped (`_repair_metrics`). A run stopped
+before its first checkpoint resumes by starting afresh. SIGINT and SIGTERM stop at the
+end of a chunk with a checkpoint (`Stopped`).
 
 An env with host state (Skiing's emulators, `artjax.run.host_state`) adds one file per
 checkpoint, `checkpoints/chunk_NNNNNN.host.npz`: the emulators behind every env state in
 the train state (the student's and any a method keeps, e.g. ART's teacher envs), captured
-right after each chunk and written (temporary file, rename) before `LATEST` moves, so
-`LATEST` never names a checkpoint without its emulators. Resuming loads them into fresh
-emulators, and the run continues exactly as if it had never stopped.
+right after each chunk and written (temporary file, rename) before the checkpoint's
+manifest, which covers it, so no complete checkpoint lacks its emulators. Resuming loads
+them into fresh emulators, and the run continues exactly as if it had never stopped.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import envs
 from artjax import config as C
 from artjax.methods import Teacher
 from artjax.run import host_state as host_lib
-from artjax.run import parallel
+from artjax.run import loggers, parallel
 from artjax.run.checkpoints import Checkpoints
 from artjax.run.errors import RunError
 from artjax.run.progress import current as current_job
@@ -225,35 +228,84 @@ def _check_finite(metrics: dict, labels: list[dict], first_update: int) -> None:
         )
 
 
+class Stopped(KeyboardInterrupt):
+    """The run was stopped by SIGINT or SIGTERM; `exit_code` is 128 + the signal's number
+    (130, 143), as a shell reports a process a signal ended. `at_once`: a second signal
+    stopped it without saving the chunk it was in (its previous checkpoint stands)."""
+
+    def __init__(self, signum: int, at_once: bool = False):
+        super().__init__(signal.Signals(signum).name)
+        self.signum, self.exit_code, self.at_once = signum, 128 + signum, at_once
+
+
+class _StopRequests:
+    """What the signal handler has seen: the first signal asks to stop at the chunk's end,
+    a second to stop at once, deferred while a checkpoint is being written (so a save is
+    never cut short, and orbax's threads never see the interrupt)."""
+
+    def __init__(self, log):
+        self.log, self.first, self.second, self.saving = log, None, None, False
+
+    def __call__(self) -> bool:
+        return self.first is not None
+
+    def handler(self, signum, frame):
+        name = signal.Signals(signum).name
+        if self.first is None:
+            self.first = signum
+            self.log(f"\n{name}: stopping when this chunk ends, with a checkpoint ({name} "
+                     "again to stop at once, keeping the previous checkpoint)")
+            return
+        if self.saving:
+            self.second = signum
+            self.log(f"\n{name} again: stopping as soon as the checkpoint being written is "
+                     "complete")
+            return
+        raise Stopped(self.first, at_once=True)
+
+    @contextlib.contextmanager
+    def saving_checkpoint(self):
+        self.saving = True
+        try:
+            yield
+        finally:
+            self.saving = False
+
+    def stop_if_asked_twice(self) -> None:
+        if self.second is not None:
+            raise Stopped(self.first, at_once=True)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 @contextlib.contextmanager
 def _interrupts_between_chunks(log):
-    """Ctrl-C during a chunk stops the run when that chunk ends (the caller then saves).
+    """SIGINT (Ctrl-C) or SIGTERM during a chunk stops the run when that chunk ends (the
+    caller then saves and raises `Stopped`); a second one stops at once, after the
+    checkpoint being written if one is.
 
     Why: a KeyboardInterrupt raised inside a host callback (Skiing's emulators; callbacks
     can run on the main thread) reaches the caller as a JaxRuntimeError, which skips the
     checkpoint, and one raised while the main thread waits for a chunk throws that chunk's
-    work away (a Skiing chunk is seconds to minutes of emulation). A second Ctrl-C stops at
-    once. Yields `interrupted() -> bool`. Outside the main thread (where signals
-    cannot be handled), or where SIGINT is ignored, it changes nothing.
+    work away (a Skiing chunk is seconds to minutes of emulation). Yields a `_StopRequests`
+    (call it: was a stop asked?). Outside the main thread (where signals cannot be
+    handled) it changes nothing; a signal that is ignored (a background job's SIGINT)
+    stays ignored.
     """
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) is signal.SIG_IGN):  # (a background job)
-        yield lambda: False
+    stop = _StopRequests(log)
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
         return
-    pressed = []
-
-    def handler(signum, frame):
-        if pressed:
-            raise KeyboardInterrupt
-        pressed.append(time.monotonic())
-        log("\nCtrl-C: stopping when this chunk ends, with a checkpoint (Ctrl-C again to stop "
-            "at once, without one)")
-
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {}
+    for sig in STOP_SIGNALS:
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            previous[sig] = signal.signal(sig, stop.handler)
     try:
-        yield lambda: bool(pressed)
+        yield stop
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def check_start(cfg: C.RunConfig, resume: bool,
@@ -270,9 +322,12 @@ def check_start(cfg: C.RunConfig, resume: bool,
         if not (run_dir / "config.json").exists():
             raise RunError(f"--resume {run_dir}: no config.json there; is it a run directory?")
     elif metrics_path.exists() and metrics_path.stat().st_size > 0:
+        started = ("; it stopped before its first checkpoint, and --resume starts it afresh"
+                   if not Checkpoints(run_dir, sub=RunFiles(run_dir, layout).checkpoint_sub)
+                   .chunks() else "")
         raise RunError(
             f"{run_dir} already holds a run (metrics.jsonl); resume it with --resume {run_dir} "
-            "or choose another --out"
+            f"or choose another --out{started}"
         )
 
 
@@ -331,8 +386,14 @@ def run(cfg: C.RunConfig, teacher: Teacher | None = None, resume: bool = False,
     # completed state must still be there to save.
     compiled: dict = {}
 
+    def note(text):  # what the progress line would otherwise leave unexplained
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
     def chunk_fn(state, plan):
         if plan not in compiled:
+            note(f"compiling a chunk of {sum(c for _, c in plan)} update(s) "
+                f"({len(compiled) + 1} of the run's chunk programs so far) ...")
             compiled[plan] = over_members(
                 lambda s, p: trainer.run_chunk(s, p, plan), env_params, sweep_params, devices,
                 loop)
@@ -340,85 +401,102 @@ def run(cfg: C.RunConfig, teacher: Teacher | None = None, resume: bool = False,
 
     ckpts = Checkpoints(run_dir, sub=files.checkpoint_sub)
     timing = Timing(files.timing, resume)
+    with _interrupts_between_chunks(log) as interrupted:
 
-    keys = parallel.shard(seed_keys(cfg, layout), devices)
-    if resume:
-        abstract = jax.eval_shape(init, keys)
-        host = host_lib.HostState.of(env, abstract)
-        state = parallel.shard(ckpts.restore(abstract), devices)
-        if host is not None:
-            state = ckpts.restore_host(host, state)
-        start_chunk = int(np.asarray(state.update)[0]) // cfg.chunk_updates
-        _truncate_metrics(metrics_path, int(np.asarray(state.update)[0]))
-        log(f"resuming {run_dir} at update {int(np.asarray(state.update)[0])} "
-            f"(chunk {start_chunk}/{trainer.num_chunks})"
-            + (", emulators restored from the checkpoint" if host is not None else ""))
-    else:
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(init(keys))
-        timing.add("init", time.perf_counter() - t0)
-        host = host_lib.HostState.of(env, state)
-        start_chunk = 0
-    # The host state that goes with `state`, captured after every chunk (the emulators run
-    # ahead of `state` while the next chunk is in flight, e.g. when Ctrl-C stops it).
-    # `current` pairs them in one variable, so a Ctrl-C between two assignments can never
-    # save a state with another chunk's emulators.
-    current = (state, host.capture(state) if host is not None else None)
+        keys = parallel.shard(seed_keys(cfg, layout), devices)
+        if resume and not ckpts.chunks():  # stopped before its first checkpoint: start afresh
+            log(f"{run_dir} has no checkpoint yet (it stopped before its first): starting it "
+                "afresh from its config.json")
+            _repair_metrics(metrics_path, 0, len(labels), log)
+            resume = False
+        if resume:
+            abstract = jax.eval_shape(init, keys)
+            host = host_lib.HostState.of(env, abstract)
+            state = parallel.shard(ckpts.restore(abstract), devices)
+            if host is not None:
+                state = ckpts.restore_host(host, state)
+            start_chunk = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+            _repair_metrics(metrics_path, int(np.asarray(state.update)[0]), len(labels), log)
+            log(f"resuming {run_dir} at update {int(np.asarray(state.update)[0])} "
+                f"(chunk {start_chunk}/{trainer.num_chunks})"
+                + (", emulators restored from the checkpoint" if host is not None else ""))
+        else:
+            t0 = time.perf_counter()
+            note(f"compiling and running the initial state of {len(labels)} member(s) ...")
+            state = jax.block_until_ready(init(keys))
+            timing.add("init", time.perf_counter() - t0)
+            host = host_lib.HostState.of(env, state)
+            start_chunk = 0
+        # The host state that goes with `state`, captured after every chunk (the emulators run
+        # ahead of `state` while the next chunk is in flight, e.g. when Ctrl-C stops it).
+        # `current` pairs them in one variable, so a Ctrl-C between two assignments can never
+        # save a state with another chunk's emulators.
+        current = (state, host.capture(state) if host is not None else None)
 
-    steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
-    bar = (Progress(cfg.run_steps, run_dir=run_dir,
-                    members=len(labels)) if progress else None)
-    done_at_start = start_chunk * steps_per_chunk
-    last_saved = start_chunk
-    saved_at = time.monotonic()
+        steps_per_chunk = cfg.chunk_updates * cfg.ppo.batch_size
+        bar = (Progress(cfg.run_steps, run_dir=run_dir,
+                        members=len(labels)) if progress else None)
+        done_at_start = start_chunk * steps_per_chunk
+        last_saved = start_chunk
+        saved_at = time.monotonic()
 
-    def save_current():
-        """The last completed chunk's state (a chunk in flight is discarded), unless saved."""
-        nonlocal last_saved, saved_at
-        state, host_snapshot = current
-        chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
-        if chunks_done > last_saved:
-            ckpts.save(state, chunks_done, host_snapshot)
-            last_saved, saved_at = chunks_done, time.monotonic()
-        timing.write()
-        return chunks_done
+        def save_current():
+            """The last completed chunk's state (a chunk in flight is discarded), unless saved."""
+            nonlocal last_saved, saved_at
+            state, host_snapshot = current
+            chunks_done = int(np.asarray(state.update)[0]) // cfg.chunk_updates
+            with interrupted.saving_checkpoint():
+                if chunks_done > last_saved:
+                    ckpts.save(state, chunks_done, host_snapshot)
+                    last_saved, saved_at = chunks_done, time.monotonic()
+                timing.write()
+            return chunks_done
 
-    try:
-        with open(metrics_path, "a") as mf, _interrupts_between_chunks(log) as interrupted:
-            for chunk in range(start_chunk, trainer.num_chunks):
-                plan = trainer.chunk_plan(chunk)
-                t0 = time.perf_counter()
-                new_state, metrics = chunk_fn(state, plan)
-                metrics = parallel.trim(jax.device_get(metrics), len(labels))
-                timing.add_chunk(plan, time.perf_counter() - t0)
-                try:
-                    _check_finite(metrics, labels, chunk * cfg.chunk_updates)
-                except RunError:
-                    save_current()  # the last good state, for a look or a changed config
-                    raise
-                current = (new_state, host.capture(new_state) if host is not None else None)
-                state = new_state
-                for row in _rows(metrics, labels, chunk * cfg.chunk_updates,
-                                 trainer.metric_names):
-                    mf.write(json.dumps(row) + "\n")
-                mf.flush()
-                done = chunk + 1
-                due = (done % cfg.checkpoint_every == 0 and time.monotonic() - saved_at
-                       >= cfg.checkpoint_min_interval_s)
-                if due or done == trainer.num_chunks:
-                    save_current()
-                if bar:
-                    ret = np.nanmean(np.asarray(metrics["return_mean"])[:, -1]) if np.isfinite(
-                        np.asarray(metrics["return_mean"])[:, -1]).any() else None
-                    bar.show(done * steps_per_chunk, done_at_start, ret,
-                             final=done == trainer.num_chunks)
-                if interrupted() and done < trainer.num_chunks:
-                    raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        chunks_done = save_current()
-        log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
-            f"--resume {run_dir}")
-        raise
+        try:
+            with open(metrics_path, "a") as mf:
+                for chunk in range(start_chunk, trainer.num_chunks):
+                    plan = trainer.chunk_plan(chunk)
+                    t0 = time.perf_counter()
+                    new_state, metrics = chunk_fn(state, plan)
+                    metrics = parallel.trim(jax.device_get(metrics), len(labels))
+                    timing.add_chunk(plan, time.perf_counter() - t0)
+                    try:
+                        _check_finite(metrics, labels, chunk * cfg.chunk_updates)
+                    except RunError:
+                        save_current()  # the last good state, for a look or a changed config
+                        raise
+                    current = (new_state, host.capture(new_state) if host is not None else None)
+                    state = new_state
+                    rows = _rows(metrics, labels, chunk * cfg.chunk_updates,
+                                 trainer.metric_names)
+                    for row in rows:
+                        mf.write(json.dumps(row) + "\n")
+                    mf.flush()
+                    loggers.write(run_dir, rows)
+                    done = chunk + 1
+                    due = (done % cfg.checkpoint_every == 0 and time.monotonic() - saved_at
+                           >= cfg.checkpoint_min_interval_s)
+                    if due or done == trainer.num_chunks:
+                        save_current()
+                        interrupted.stop_if_asked_twice()
+                    if bar:
+                        ret = np.nanmean(np.asarray(metrics["return_mean"])[:, -1]) if np.isfinite(
+                            np.asarray(metrics["return_mean"])[:, -1]).any() else None
+                        bar.show(done * steps_per_chunk, done_at_start, ret,
+                                 final=done == trainer.num_chunks)
+                    if interrupted() and done < trainer.num_chunks:
+                        raise Stopped(interrupted.first)
+        except KeyboardInterrupt as e:
+            if getattr(e, "at_once", False):
+                log(f"\nstopped at once: the chunk in flight is discarded, checkpoint "
+                    f"{last_saved} stands; continue with --resume {run_dir}")
+            else:
+                chunks_done = save_current()
+                log(f"\ninterrupted after {chunks_done} chunks: checkpoint saved; continue with "
+                    f"--resume {run_dir}")
+            raise
+        finally:
+            loggers.close(run_dir)
     if layout[1] > 1:  # every process has written its rows; process 0 merges them
         parallel.barrier(f"artjax-run-{run_dir}-done")
         if layout[0] == 0:
@@ -460,22 +538,62 @@ class Timing:
         os.replace(tmp, self.path)
 
 
-def _truncate_metrics(path: Path, updates: int) -> None:
-    """Keep the metric rows of the first `updates` updates (those the checkpoint covers)."""
+def _repair_metrics(path: Path, updates: int, members: int, log=print) -> None:
+    """Make the metric file hold exactly the rows of the first `updates` updates (those the
+    checkpoint covers; `members` rows each), before a resume appends the rest.
+
+    Rows past the checkpoint and a last line cut short by a crash are dropped (the resumed
+    run writes them again), and the log says so. A damaged line elsewhere, or a row the
+    checkpoint covers that is missing, is a RunError and the file is left as it is: those
+    rows cannot be written again, so they are never dropped behind the user's back."""
     if not path.exists():
+        if updates:
+            raise RunError(f"{path} is missing: it held the rows of updates 1-{updates} that "
+                           "the checkpoint covers; put it back (or start a new run)")
         return
-    keep = []
-    with open(path) as f:
-        for line in f:
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                break  # a partly written last line
-            if row.get("update", 0) <= updates:
-                keep.append(line if line.endswith("\n") else line + "\n")
+    text = path.read_text(errors="replace")
+    lines = text.split("\n")
+    cut = ""
+    if lines and lines[-1] == "":
+        lines.pop()  # the newline that ends the last row
+    elif lines:
+        try:
+            json.loads(lines[-1])
+        except json.JSONDecodeError:
+            cut = lines.pop()  # a row cut short while it was written
+    keep, dropped, counts = [], 0, {}
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            update = int(row["update"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise RunError(
+                f"{path}: line {number} is not a metric row ({line[:60]!r}); nothing was "
+                f"changed. Repair or delete that line, then resume again") from None
+        if update <= updates:
+            keep.append(line + "\n")
+            counts[update] = counts.get(update, 0) + 1
+        else:
+            dropped += 1
+    short = [u for u in range(1, updates + 1) if counts.get(u, 0) != members]
+    if short:
+        span = f"{short[0]}" if len(short) == 1 else f"{short[0]}-{short[-1]} ({len(short)})"
+        raise RunError(
+            f"{path} lacks rows the checkpoint covers (update(s) {span}: {members} row(s) "
+            "each expected) and a resume cannot write them again; nothing was changed. "
+            "Restore the file, or start a new run")
+    if not dropped and not cut:
+        return
     tmp = path.with_suffix(".tmp")
     tmp.write_text("".join(keep))
     os.replace(tmp, path)
+    log(f"{path.name}: kept the {len(keep)} rows up to update {updates} (the checkpoint); "
+        + ", ".join(x for x in (f"dropped {dropped} row(s) past it" if dropped else "",
+                                f"a last line cut short ({len(cut)} characters)" if cut
+                                else "") if x)
+        + ", which the resumed run writes again")
 
 
 def load_run(run_dir: str | Path, load_teacher=None, host_state: bool = False):

@@ -140,6 +140,31 @@ def load_authors_teacher(name: str) -> Teacher:
                    run_dir=authors_files.PREFIX + name)
 
 
+def locate(ref: str, run_dir: str | Path | None = None) -> str:
+    """The teacher directory that `ref` (a run's `teacher` or `ideal_teacher` field) names,
+    wherever the run and its teacher have moved: `ref` itself (from the current folder),
+    then `ref` below the run's folder or any folder above it (a project moved whole), then
+    the store's folder of that name (`$ARTJAX_TEACHERS`). `authors:NAME` is returned as it
+    is. RunError naming the places looked in and the fix when none holds it."""
+    if not ref or ref.startswith(authors_files.PREFIX):
+        return ref
+    path = Path(ref)
+    tried = [path]
+    if not path.is_absolute() and run_dir is not None:
+        here = Path(run_dir).absolute()
+        tried += [parent / path for parent in (here, *here.parents)]
+    tried.append(store_root() / path.name)
+    for cand in tried:
+        if (cand / "config.json").exists():
+            return str(cand)
+    where = ", ".join(dict.fromkeys(str(c) for c in (tried[0], tried[-1])))
+    raise RunError(
+        f"teacher {ref!r}" + (f" (named in {Path(run_dir) / 'config.json'})" if run_dir else "")
+        + f" is not there (looked in {where} and the run's folders): set ARTJAX_TEACHERS to "
+        f"the teacher store that holds {path.name}/, or move that folder back to {ref}"
+    )
+
+
 def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
     """The teacher `cfg.method` needs (None for methods without one): `cfg.teacher` (for
     `ideal`: `cfg.ideal_teacher`) if given, else the store's, trained first if missing
@@ -150,7 +175,7 @@ def resolve(cfg, log=print, train: bool = True) -> Teacher | None:
     task = C.teacher_task(cfg)
     given = C.teacher_dir_of(cfg)
     if given:
-        teacher = load_teacher(given)
+        teacher = load_teacher(locate(given, cfg.out))
         if teacher.task != task:
             flag = "--ideal-teacher" if cfg.method == "ideal" else "--teacher"
             what = ("the ideal teacher must be trained on the student's task" if

@@ -13,7 +13,7 @@ from artjax import cli
         (["train", "--method", "dagger"], "method: unknown method 'dagger'; known: no_advice"),
         (["train", "--ppo.minibatch-size", "300"], "ppo.minibatch_size: 300 does not divide"),
         (["train", "--total-steps", "-5"], "total_steps: must be positive"),
-        (["train", "--seeds", "many"], "seeds: expected int"),
+        (["train", "--seeds", "many"], "seeds: expected a whole number"),
         (["train", "--config", "/nonexistent.json"], "does not exist"),
         (["reproduce", "--only", "fig99"], "unknown part"),
         (["compare", "--methods", "art,dagger"], "unknown method(s) dagger"),

@@ -60,8 +60,11 @@ def test_bad_ppo_fields_are_named(change, match):
 
 def test_json_round_trip(tmp_path):
     cfg = presets.preset("usar10")
+    C.save(cfg, tmp_path / "saved.json")
+    assert C.load(tmp_path / "saved.json") == cfg
+    # a run's own config.json: `out` is the folder holding it, wherever it has moved
     C.save(cfg, tmp_path / "config.json")
-    assert C.load(tmp_path / "config.json") == cfg
+    assert C.load(tmp_path / "config.json") == replace(cfg, out=str(tmp_path))
 
 
 def test_load_errors(tmp_path):
@@ -82,7 +85,7 @@ def test_overrides_parse_strings():
     })
     assert cfg.ppo.lr == 3e-4 and cfg.seeds == 5 and cfg.ppo.network.hidden == (128, 32)
     assert cfg.ppo.normalize_advantages is False
-    with pytest.raises(C.ConfigError, match="seeds: expected int"):
+    with pytest.raises(C.ConfigError, match="seeds: expected a whole number"):
         C.override(cfg, {"seeds": "many"})
     with pytest.raises(C.ConfigError, match="ppo.nope: unknown field"):
         C.override(cfg, {"ppo.nope": 1})

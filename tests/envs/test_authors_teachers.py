@@ -7,6 +7,7 @@ rubble 30%; random 0.17; navigation target teacher: 100% success, return 0.86).
 """
 
 import jax
+import numpy as np
 import pytest
 
 import envs
@@ -16,7 +17,7 @@ from artjax.run.evaluate import evaluate_policy, summarise
 pytestmark = pytest.mark.slow
 
 if not authors_teachers.default_dir().is_dir():
-    pytest.skip("shared/data/authors-teachers not found next to the checkout",
+    pytest.skip(f"the authors' teachers are not in {authors_teachers.default_dir()}",
                 allow_module_level=True)
 
 
@@ -28,11 +29,18 @@ def _evaluate(env_name, policy_name, task, n):
 
 
 def test_usar_source_teacher_rescues_in_our_usar():
-    s = _evaluate("usar", "14room_ignore_rubble", "target", 64)
-    # References: 0.95-0.97 return, 90% victims, 30% rubble; random legal play 0.17.
-    assert s["episode_return"] > 0.75, s
-    assert s["victim_found"] > 0.75, s
-    assert s["rubble_removed"] < 0.6, s
+    n = 64
+    s = _evaluate("usar", "14room_ignore_rubble", "target", n)
+    # References: 0.95-0.97 return, 90% victims, 30% rubble; random legal play 0.17. Each
+    # within 4 standard errors of its reference at 64 episodes: the return's as measured
+    # (per-episode sd about 0.3, so about 0.04; required below 0.05 for the band to mean
+    # something), the fractions' binomial: sqrt(0.9 x 0.1 / 64) = 0.0375 for victims,
+    # sqrt(0.3 x 0.7 / 64) = 0.057 for rubble.
+    se = s["episode_return_se"]
+    assert 0 < se < 0.05, s
+    assert 0.95 - 4 * se < s["episode_return"] < 0.97 + 4 * se, s
+    assert abs(s["victim_found"] - 0.9) < 4 * np.sqrt(0.9 * 0.1 / n), s
+    assert abs(s["rubble_removed"] - 0.3) < 4 * np.sqrt(0.3 * 0.7 / n), s
 
 
 def test_navigation_teachers_go_to_their_corner():

@@ -7,6 +7,7 @@ crossing; capsules at (1, 6), (26, 6), (1, 23), (26, 23); ghosts start at (10, 1
 (13, 13), (14, 13), (17, 13) (the outer two are dead ends); Pacman at (14, 1).
 """
 
+import functools
 from collections import deque
 
 import chex
@@ -249,19 +250,36 @@ def _ghost0_moves(state, params, n=4000):
     return freq
 
 
+GHOST_SAMPLES = 16_000
+
+
+def _assert_chases_with_probability_point_eight(f, best, other, n=GHOST_SAMPLES):
+    """The ghost takes one of its 2 best directions with 0.8 / 2 + 0.2 / 4 = 0.45 each and
+    the 2 others with 0.2 / 4 = 0.05 each (4 legal moves). Tolerances: 4 standard errors of
+    a frequency over n = 16000 draws, sqrt(p (1 - p) / n): 4 x 0.0039 = 0.016 at 0.45,
+    4 x 0.0017 = 0.0069 at 0.05. A chase probability q gives q / 2 + (1 - q) / 4 and
+    (1 - q) / 4; q = 0.7 or 0.9 moves them by 0.025 (6 and 14 standard errors), so neither
+    passes. The chase probability itself, f(best) - f(other) summed, is an average of +-1
+    draws with sd sqrt(1 - 0.8^2) = 0.6: 4 x 0.6 / sqrt(n) = 0.019, against 0.1 to 0.7/0.9."""
+    for d in best:
+        assert f[d] == pytest.approx(0.45, abs=4 * np.sqrt(0.45 * 0.55 / n)), f
+    for d in other:
+        assert f[d] == pytest.approx(0.05, abs=4 * np.sqrt(0.05 * 0.95 / n)), f
+    chase = sum(f[d] for d in best) - sum(f[d] for d in other)
+    assert chase == pytest.approx(0.8, abs=4 * 0.6 / np.sqrt(n)), f
+
+
 def test_ghost_moves_toward_pacman_with_probability_point_eight():
     # Ghost at the (6, 21) crossing, Pacman to the south-east: S and E are best.
     s0 = ENV.make_state((14, 1), ghosts_with(0, (6, 21)))
-    f = _ghost0_moves(s0, TARGET)
-    for d, p in {S: 0.45, E: 0.45, N: 0.05, W: 0.05}.items():
-        assert f[d] == pytest.approx(p, abs=0.03), f
+    f = _ghost0_moves(s0, TARGET, n=GHOST_SAMPLES)
+    _assert_chases_with_probability_point_eight(f, best=(S, E), other=(N, W))
 
 
 def test_scared_ghost_moves_away():
     s0 = ENV.make_state((14, 1), ghosts_with(0, (6, 21)), scared_timer=30)
-    f = _ghost0_moves(s0, TARGET)
-    for d, p in {N: 0.45, W: 0.45, S: 0.05, E: 0.05}.items():
-        assert f[d] == pytest.approx(p, abs=0.03), f
+    f = _ghost0_moves(s0, TARGET, n=GHOST_SAMPLES)
+    _assert_chases_with_probability_point_eight(f, best=(N, W), other=(S, E))
 
 
 def test_ghost_does_not_reverse_unless_at_a_dead_end(tmp_path):
@@ -467,11 +485,42 @@ def test_rewards_are_events_times_weights(rollout):
         np.testing.assert_allclose(traj["reward"], traj["events"] @ w, rtol=1e-6)
 
 
+@functools.cache
+def _play_on(num_steps):
+    """Random play of `num_steps` steps from given (batched) states, as the rollout's."""
+    def one(params, carry, k):
+        state = carry
+        k_act, k_env = jax.random.split(k)
+        n = state.time.shape[0]
+        action = jax.random.randint(k_act, (n,), 0, ENV.num_actions)
+        _, nxt, r, te, tr, info = jax.vmap(ENV.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, n), state, action, params)
+        return nxt, dict(reward=r, terminated=te, truncated=tr, **info)
+
+    @jax.jit
+    def run(key, state, params):
+        return jax.lax.scan(functools.partial(one, params), state,
+                            jax.random.split(key, num_steps))[1]
+
+    return run
+
+
 def test_episode_statistics(rollout):
+    keys = ("episode_done", "won", "died", "terminated", "food_eaten_fraction", "ghosts_eaten",
+            "events")
     for name, traj in rollout.items():
+        # Random chasers rarely end an episode in 200 steps: each task's play is continued
+        # from its last states put 5 steps before the 600-step clock, so that every env
+        # ends an episode there (by the clock, or sooner).
+        last = jax.tree.map(lambda a: a[-1], traj["next_state"])
+        last = last.replace(time=jnp.full_like(last.time, 595))
+        more = _play_on(10)(jax.random.key(11), last, ENV.task(name))
+        traj = {k: np.concatenate([traj[k], np.asarray(more[k])]) for k in keys}
         done = traj["episode_done"]
-        assert done.sum() > 0 or name == "source"  # random chasers rarely end in 200 steps
+        assert done[200:].any(axis=0).all(), name  # every env ended one in the last 10
+        assert done.sum() >= 32, name
         won, died = traj["won"][done], traj["died"][done]
+        assert won.size == died.size == done.sum() > 0
         assert ((won + died) <= 1).all()
         np.testing.assert_array_equal(won + died > 0, traj["terminated"][done])
         frac = traj["food_eaten_fraction"][done]
@@ -489,6 +538,9 @@ def test_determinism():
     for k in ("obs", "reward", "action"):
         np.testing.assert_array_equal(a[k], b[k])
     np.testing.assert_array_equal(a["state"].ghost_pos2, b["state"].ghost_pos2)
+    c = random_legal_rollout(ENV, TARGET, jax.random.key(6), 8, 100)  # another key: other play
+    assert not np.array_equal(a["action"], c["action"])
+    assert not np.array_equal(a["state"].ghost_pos2, c["state"].ghost_pos2)
 
 
 def test_vmap_over_the_two_tasks():
@@ -529,7 +581,7 @@ def test_the_authors_shipped_policies_play_as_measured():
     from artjax.run.evaluate import evaluate_policy
 
     if not authors_teachers.default_dir().is_dir():
-        pytest.skip("shared/data/authors-teachers not found next to the checkout")
+        pytest.skip(f"the authors' teachers are not in {authors_teachers.default_dir()}")
     out = {}
     for name in ("pacman_avoider", "pacman_chaser"):
         policy = authors_teachers.make_sampler(name)

@@ -483,12 +483,33 @@ def test_an_emulator_fault_is_a_clear_error_not_a_hang(env, fault, message):
 
 
 @pytest.mark.timeout(30)
-def test_an_action_out_of_range_is_named():
+def test_an_action_out_of_range_is_named_and_the_pool_stays_usable():
     fresh = envs.make("skiing", num_workers=1)
     slots, seq, _ = fresh.pool.allocate(1)
-    with pytest.raises(ale_pool.AlePoolError, match="action 5 out of range"):
+    with pytest.raises(ale_pool.InvalidActionError, match=r"frame action 5 \(valid actions: "
+                       r"0..2\); the step was refused, nothing was emulated"):
         fresh.pool.step(slots, seq, [False], [[5, -1]])
-    assert fresh.pool.closed
+    assert not fresh.pool.closed
+    fresh.pool.step(slots, seq, [False], [[1, -1]])  # the same state steps on
+    fresh.close()
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_action_out_of_range_is_one_error_eager_or_jitted(env):
+    """3, -1 and 200 are each refused (not 3 closing the pool while -1 and 200 emulate
+    nothing), eagerly before anything runs and under jit on the host; the env steps on."""
+    p = env.default_params
+    obs, state = env.reset(jax.random.key(0), p)
+    step = jax.jit(env.step)
+    for action in (3, -1, 200):
+        with pytest.raises(ale_pool.InvalidActionError, match=f"action {action} out of range: "
+                           r"Skiing has 3 actions \(0 NOOP, 1 RIGHT, 2 LEFT\)"):
+            env.step(jax.random.key(1), state, action, p)
+        with pytest.raises(Exception, match="an agent action outside the action set"):
+            jax.block_until_ready(step(jax.random.key(1), state, jnp.int32(action), p))
+    assert not env.pool.closed
+    _, after, *_ = step(jax.random.key(1), state, jnp.int32(RIGHT), p)
+    assert int(after.time) == 1
 
 
 # --- the pipelined step: two half-batches in flight --------------------------------------

@@ -79,7 +79,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     for f in latest.rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
-    with pytest.raises(runner.RunError, match="corrupt or was written by a different config"):
+    with pytest.raises(runner.RunError, match="is corrupt: .* does not match its checksum"):
         launch.train(tiny_config(out, total_steps=128 * 4), resume=True, progress=False)
 
 
