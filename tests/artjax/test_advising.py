@@ -81,7 +81,8 @@ def test_log_prob_options(mode):
     else:
         want = jnp.log(0.6 * jnp.exp(ls[rows, adv.action]) + 0.4 * jnp.exp(lt[rows, adv.action]))
     np.testing.assert_allclose(adv.log_prob, want, rtol=1e-5, atol=1e-6)
-    assert 0.35 < float(adv.advised.mean()) < 0.45  # a coin per env with p = 0.4
+    # A coin per env with p = 0.4: within 4 standard errors, 4 sqrt(0.4 x 0.6 / 1000) = 0.062.
+    assert float(adv.advised.mean()) == pytest.approx(0.4, abs=4 * np.sqrt(0.4 * 0.6 / n))
 
 
 def test_batch_coin_is_shared_by_all_envs():

@@ -169,7 +169,7 @@ def test_fit_reports_the_weighted_loss():
         m["holdout_nonzero_loss"] * nz + m["holdout_zero_loss"] * (total - nz),
         rtol=1e-5,
     )
-    assert all(v.dtype == jnp.float32 and v.shape == () for v in m.values())
+    assert m and all(v.dtype == jnp.float32 and v.shape == () for v in m.values())
 
 
 @pytest.mark.timeout(120)
@@ -243,6 +243,8 @@ def test_fit_is_deterministic_and_vmaps_over_seeds():
     p_b, m_b = one(first, keys[0])
     jax.tree.map(np.testing.assert_array_equal, p_a, p_b)
     assert float(m_a["train_loss"]) == float(m_b["train_loss"])
+    p_c, _ = one(first, keys[1])  # the same start, another key: other minibatches
+    assert not np.array_equal(jax.tree.leaves(p_a)[0], jax.tree.leaves(p_c)[0])
 
     many = jax.jit(jax.vmap(lambda p, k: fit(net, p, data, None, k, cfg)))
     p_v, m_v = many(params0, keys)

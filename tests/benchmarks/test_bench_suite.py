@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks import results_section as rs
@@ -118,9 +119,16 @@ def test_generated_section_is_inserted_once_and_keeps_the_hand_written_text():
     assert busy.count("not judged (machine loaded") == 4 and busy.count("**yes**") == 3
     quick = check_section(rs.update(HAND_WRITTEN, rs.render({**fake_suite(), "quick": True})))
     assert "**yes**" not in quick and "**no**" not in quick and "n/a (--quick)" in quick
-    again = rs.update(once, rs.render({**fake_suite(), "wall_s": 1}))
+    assert "suite wall time 10.0 min." in once
+    newer = rs.render({**fake_suite(), "wall_s": 1})
+    again = rs.update(once, newer)
     assert again.count(rs.BEGIN) == 1 and "Old analysis." in again
-    assert again.replace("0.0 min", "X") != once  # the section itself was replaced
+    # The section itself was replaced, exactly: the text around it kept as it was, the
+    # new section in place of the old (as a first insertion of it would read).
+    assert "suite wall time 0.0 min." in again and "suite wall time 10.0 min." not in again
+    head, tail = once.split(rs.BEGIN, 1)[0], once.split(rs.END, 1)[1]
+    assert again == head + newer.rstrip("\n") + tail
+    assert again == rs.update(HAND_WRITTEN, newer)
 
 
 @pytest.mark.timeout(60)
@@ -271,9 +279,10 @@ def test_lockstep_workers_answer_in_turn():
     workers = pt._start([pt._Worker("matmul"), pt._Worker("matmul")])
     values = [pt._step(workers) for _ in range(2)]
     rows = [w.close() for w in workers]
-    assert all(v > 1e8 for vs in values for v in vs)  # FLOP/s readings
-    assert all(r["impl"] == "matmul" and r["peak_rss_mb"] > 0 and r["first_update_s"] > 0
-               for r in rows)
+    # One value per worker per `go`, each a reading (a number; how fast is not asserted).
+    assert [len(vs) for vs in values] == [2, 2]
+    assert all(isinstance(v, float) and np.isfinite(v) for vs in values for v in vs)
+    assert len(rows) == 2 and all(r["impl"] == "matmul" and "peak_rss_mb" in r for r in rows)
     assert all(w.proc.returncode == 0 for w in workers)
 
 

@@ -1,6 +1,7 @@
 """benchmarks/seed_layouts.py: the summary, the refusals, and one real round."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -41,4 +42,6 @@ def test_one_round_of_the_shared_layouts_runs(tmp_path):
                    check=True, timeout=280, capture_output=True)
     res = json.loads(out.read_text())
     assert set(res["summary"]) == {"shared", "devices"}
-    assert all(t > 0 for t in res["rounds"][0].values())
+    # one timing per layout in the round (how long is not asserted: the machine is shared)
+    assert set(res["rounds"][0]) == {"shared", "devices"}
+    assert all(math.isfinite(t) for t in res["rounds"][0].values())

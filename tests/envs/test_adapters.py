@@ -33,6 +33,8 @@ def test_same_seed_same_episode():
         ra = a.step(1)
         rb = b.step(1)
         np.testing.assert_array_equal(ra[0], rb[0])
+    other = [envs.to_gymnasium(envs.make("usar")).reset(seed=s)[0] for s in (4, 5)]
+    assert any(not np.array_equal(oa, o) for o in other)  # other seeds, other episodes
 
 
 @pytest.mark.parametrize("bad", [7, -1, 2.5, "left"])
@@ -53,17 +55,26 @@ def test_vector_env_autoresets_in_the_same_step():
     obs, info = venv.reset(seed=0)
     assert obs.shape == (16, 12, 12, 3) and info["action_mask"].shape == (16, 7)
     rng = np.random.default_rng(0)
-    ended = 0
+    ended = reached = 0
+    length = np.zeros(16, int)  # each env's steps into its current episode
     for _ in range(250):
         mask = info["action_mask"].astype(bool)
         actions = np.array([rng.choice(np.nonzero(m)[0]) for m in mask])
         obs, rew, term, trunc, info = venv.step(actions)
+        length += 1
         done = term | trunc
         ended += done.sum()
-        # A fresh episode starts in the same step; final_obs is the ending observation.
-        assert (info["episode_length"][done] > 0).all()
+        # The episode that ended is reported whole; the next one starts in the same step.
+        np.testing.assert_array_equal(info["episode_length"][done], length[done])
+        assert (info["episode_length"][~done] == 0).all()
+        length[done] = 0
         assert (info["final_obs"][~done] == obs[~done]).all()
-    assert ended >= 16
+        # final_obs is the ending observation (the agent on the goal where it reached it),
+        # obs the fresh episode's: they differ wherever an episode ended on the goal.
+        for e in np.flatnonzero(term):
+            reached += 1
+            assert (info["final_obs"][e] != obs[e]).any(), e
+    assert ended >= 16 and reached > 0
     with pytest.raises(ValueError, match="invalid actions"):
         venv.step(np.full(16, 9))
 

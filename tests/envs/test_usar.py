@@ -149,6 +149,9 @@ def test_same_key_same_trajectory():
     b = random_legal_rollout(ENV, TARGET, jax.random.key(5), num_envs=64, num_steps=700)
     for k in ("obs", "action", "reward", "terminated"):
         np.testing.assert_array_equal(a[k], b[k])
+    c = random_legal_rollout(ENV, TARGET, jax.random.key(6), num_envs=64, num_steps=700)
+    assert not np.array_equal(a["obs"], c["obs"])  # another key, other layouts and play
+    assert not np.array_equal(a["action"], c["action"])
 
 
 def test_vmap_over_tasks_gives_each_its_rewards():

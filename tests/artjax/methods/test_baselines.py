@@ -12,6 +12,7 @@ import pytest
 import envs
 from artjax import advising, methods, ppo, reward_model
 from artjax import config as C
+from artjax.nn.networks import ActorCritic
 from artjax.run import launch
 from artjax.train import make_train
 from tests.artjax.helpers import tiny_config
@@ -134,8 +135,24 @@ def test_distill_reward_is_potential_based_along_episodes():
     params = env.default_params
     mstate = method.init(jax.random.PRNGKey(0), params)
     state = trainer.init(jax.random.PRNGKey(1))
-    # Its normaliser: RMS of Phi over the teacher's states is `scale`.
-    assert float(mstate.scale) > 0
+    # Its normaliser: Phi = c V_T, c making the RMS of Phi over the states the teacher
+    # visits in the student's env (init's draw: its key, ceil(512 / 8) steps of 8 envs)
+    # equal to `scale`, 3. Those states redrawn here, V_T read off the teacher's network.
+    teacher = method.teacher
+    n = cfg.ppo.num_envs
+    k_reset, k_roll = jax.random.split(jax.random.PRNGKey(0))
+    obs0, st0 = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n), params)
+    mask0 = jax.vmap(env.action_mask, in_axes=(0, None))(st0, params)
+    _, visited = ppo.rollout(env, params,
+                             lambda o, m: teacher.network.apply(teacher.params, o, m)[0], None,
+                             st0, obs0, mask0, k_roll, -(-512 // n))
+    flat = visited.obs.reshape(-1, *visited.obs.shape[2:])
+    assert flat.shape[0] == 512
+    v_t = np.asarray(teacher.network.apply(teacher.params, flat, method=ActorCritic.value))
+    assert np.sqrt(np.mean(v_t ** 2)) > 0 and float(mstate.scale) != pytest.approx(1.0)
+    phi_t = np.asarray(method.potential(mstate, flat))
+    np.testing.assert_allclose(phi_t, float(mstate.scale) * v_t, rtol=1e-6)
+    assert np.sqrt(np.mean(phi_t.astype(np.float64) ** 2)) == pytest.approx(3.0, rel=1e-4)
 
     def policy(obs, mask):
         return trainer.network.apply(state.params, obs, mask)[0]
@@ -182,7 +199,9 @@ def test_iaa_advises_only_where_the_gate_is_open():
                                log_prob="teacher")
     advised, gate = np.asarray(adv.advised), np.asarray(gate)
     assert not advised[~gate].any()
-    assert advised[gate].mean() == pytest.approx(0.3, abs=0.015)
+    # p = 0.3 on the ~10000 open states: within 4 standard errors, 4 sqrt(0.3 x 0.7 / n).
+    assert gate.sum() > 9000
+    assert advised[gate].mean() == pytest.approx(0.3, abs=4 * np.sqrt(0.21 / gate.sum()))
     # Advised steps carry the teacher's log-probability (the ratio pi_S / pi_T).
     np.testing.assert_allclose(np.asarray(adv.log_prob)[advised], np.log(0.25), rtol=1e-5)
 
@@ -193,9 +212,11 @@ def test_iaa_gate_follows_the_value_gap_in_training():
     state = trainer.init(jax.random.PRNGKey(0))
     flags = trainer.flags(1)
     assert flags.advise and flags.record
-    # V_tgt starts as V_src: the gap is 0 <= tau everywhere, so it advises with p.
+    # V_tgt starts as V_src: the gap is 0 <= tau everywhere, so it advises with p. A coin
+    # per step of the 8 x 16 = 128: within 4 standard errors, 4 sqrt(0.6 x 0.4 / 128) = 0.17.
+    tol = 4 * np.sqrt(0.6 * 0.4 / cfg.ppo.batch_size)
     _, m = trainer.update(state, flags=flags)
-    assert float(m["advised_fraction"]) == pytest.approx(0.6, abs=0.1)
+    assert float(m["advised_fraction"]) == pytest.approx(0.6, abs=tol)
     # A V_tgt that differs everywhere closes the gate at tau = 0: no advice at all.
     ms = state.method_state
     shifted = jax.tree.map(lambda x: x, ms.v_params)
@@ -208,7 +229,7 @@ def test_iaa_gate_follows_the_value_gap_in_training():
     # ...and a wide tau opens it again.
     wide = make_train(env, replace(cfg, iaa=C.IAAConfig(tau=10.0)), trainer.method.teacher)
     _, m = wide.update(closed, flags=flags)
-    assert float(m["advised_fraction"]) == pytest.approx(0.6, abs=0.1)
+    assert float(m["advised_fraction"]) == pytest.approx(0.6, abs=tol)
 
 
 def test_iaa_fits_the_critic_copy_and_freezes_the_actor():
@@ -219,6 +240,28 @@ def test_iaa_fits_the_critic_copy_and_freezes_the_actor():
     for _ in range(5):
         state, m = update(state)
         losses.append(float(m["iaa_value_loss"]))
+    # It fits: on one batch of the student's, V_tgt's squared error to that batch's own
+    # lambda-returns (the targets `record` fits to, from V_tgt before the fit) falls.
+    method = trainer.method
+    policy = trainer.network.apply
+    ms = state.method_state
+    _, traj = ppo.rollout(env, env.default_params,
+                          lambda o, m: policy(state.params, o, m)[0], None, state.env_state,
+                          state.obs, state.mask, jax.random.PRNGKey(5), cfg.ppo.rollout_length)
+    flat = traj.obs.reshape(-1, *traj.obs.shape[2:])
+    last_obs = state.obs  # the batch's bootstrap observations: any fixed ones do here
+    values = method._v(ms.v_params, flat).reshape(traj.reward.shape)
+    _, returns = ppo.gae(traj.reward, values, traj.terminated, traj.truncated, values,
+                         method._v(ms.v_params, last_obs), cfg.ppo.gamma, cfg.ppo.gae_lambda)
+    returns = np.asarray(returns).reshape(-1)
+
+    def error(v_params):
+        return float(np.mean((np.asarray(method._v(v_params, flat)) - returns) ** 2))
+
+    fitted = jax.jit(method.record)(ms, traj, last_obs)
+    assert float(fitted.value_loss) == pytest.approx(error(ms.v_params), rel=1e-4)
+    assert error(fitted.v_params) < 0.7 * error(ms.v_params), (error(ms.v_params),
+                                                               error(fitted.v_params))
     v = state.method_state.v_params["params"]
     t = trainer.method.teacher.params["params"]
     for a, b in zip(jax.tree.leaves(v["actor"]), jax.tree.leaves(t["actor"]), strict=True):

@@ -109,6 +109,7 @@ def test_iftp_one_without_decay_advises_every_step(teacher_dirs, tmp_path):
                       advice=C.AdviceConfig(iftp=1.0, adr=1.0, cutoff=10**9))
     launch.train(cfg, progress=False)
     rows = _rows(tmp_path / "all")
+    assert len(rows) == 2 * 8
     assert all(r["advised_fraction"] == 1.0 and r["advice_prob"] == 1.0 for r in rows)
 
 
@@ -138,7 +139,7 @@ def test_compare_art_and_no_advice_with_report(teacher_dirs, tmp_path):
     assert "| art |" in text and "| no_advice |" in text and "ART: reward models" in text
     logs = []
     compare.run_methods(base, ["art", "no_advice"], out, log=logs.append)
-    assert all("finished earlier" in line for line in logs)
+    assert logs and all("finished earlier" in line for line in logs)
     with pytest.raises(runner.RunError, match="different config"):
         compare.run_methods(replace(base, seeds=3), ["no_advice"], out, log=lambda s: None)
 
@@ -238,7 +239,8 @@ def test_the_random_baseline_is_the_no_advice_run_trained_once(tmp_path):
         for r in _rows(tmp_path / "random_alone")]
     logs.clear()
     compare.run_methods(base, ["no_advice", "random"], out, log=logs.append)
-    assert all("finished earlier" in line or "no_advice run" in line for line in logs), logs
+    assert logs and all("finished earlier" in line or "no_advice run" in line
+                        for line in logs), logs
     (out / "random").unlink()
     (out / "random").mkdir()
     with pytest.raises(runner.RunError, match="not a link"):
@@ -294,7 +296,8 @@ def test_diagnostics_find_no_spurious_reward_with_an_exact_error_model(teacher_d
     before = jax.jit(plain.diagnose)(mstate, mstate.params, target, jax.random.split(key)[0])
     np.testing.assert_allclose(metrics["teacher_target_return_before"], before["true_return"])
     assert set(methods.DIAGNOSTICS) <= set(metrics)
-    assert all(np.isfinite(float(metrics[k])) for k in methods.DIAGNOSTICS)
+    assert methods.DIAGNOSTICS and all(np.isfinite(float(metrics[k]))
+                                       for k in methods.DIAGNOSTICS)
 
 
 def test_the_adaptation_time_limit_ends_the_teachers_episodes_there():

@@ -229,12 +229,31 @@ def test_results_table_and_files(tmp_path):
     assert data["reference"] == {"label": "ideal teacher", "value": 1.4,
                                  "threshold": pytest.approx(1.26)}
     assert data["ci"]["level"] == 0.95 and data["ci"]["n_boot"] == 2000
-    expect = curves.summarise_compare(tmp_path, methods, 1.4)
+    # The expectations worked out from make_compare's curves, not read off the code: 10
+    # episodes an update, so a 100-episode window is the last 10 updates with episodes;
+    # the updates every seed has (art's seed 11 stopped at 18); AUC the trapezoid over
+    # the defined points over their range; final the mean of the last ceil(10%) updates.
+    slopes = {"art": ((0.10, 0.12, 0.11), 2, 18), "non_adaptive": ((0.05, 0.06, 0.04), 1, 20),
+              "no_advice": ((0.01, 0.02, 0.015), 0, 20)}
     for m in methods:
         got = data["methods"][m]
+        seed_slopes, nulls, n = slopes[m]
+        per_seed = {"auc": [], "final": []}
+        for slope in seed_slopes:
+            u = np.arange(1, n + 1)
+            smooth = np.array([np.nan if k <= nulls else
+                               np.mean(slope * np.arange(max(nulls + 1, k - 9), k + 1))
+                               for k in u])
+            ok = np.isfinite(smooth)
+            x, y = STEP * u[ok], smooth[ok]
+            per_seed["auc"].append(np.sum((y[1:] + y[:-1]) / 2 * np.diff(x)) / (x[-1] - x[0]))
+            per_seed["final"].append(smooth[-2:].mean())  # ceil(0.1 x 18 or 20) = 2
         for key in ("auc", "final"):
-            for k in ("mean", "lo", "hi"):
-                assert got[key][k] == pytest.approx(expect[m][key][k])
+            assert got[key]["mean"] == pytest.approx(np.mean(per_seed[key]), rel=1e-9)
+            # a percentile bootstrap CI of the mean lies within the seeds' own values
+            assert (min(per_seed[key]) - 1e-12 <= got[key]["lo"] <= got[key]["mean"]
+                    <= got[key]["hi"] <= max(per_seed[key]) + 1e-12)
+            assert got[key]["lo"] < got[key]["hi"]
             assert rows[m][{"auc": "AUC", "final": "final return"}[key]] == (
                 f"{got[key]['mean']:.3f} [{got[key]['lo']:.3f}, {got[key]['hi']:.3f}]")
         st = got["steps_to_threshold"]

@@ -47,7 +47,10 @@ def test_single_seed_and_colours(tmp_path):
     write_run(tmp_path / "art", {0: [None, 0.2, 0.4, 0.6]})
     assert _is_png(plots.plot_returns(tmp_path, ["art"], tmp_path / "one.png", "one seed"))
     assert plots.colour("art") == "#d62728" and plots.colour("ideal") == "#2ca02c"
-    assert plots.colour("my_method") == plots.colour("my_method") in plots.PALETTE
+    # An unknown method's colour is PALETTE[crc32(name) % 6], worked out here: the same in
+    # every figure and every process (no salted hash()), and not the same for every name.
+    assert plots.colour("my_method") == "#e377c2"  # crc32 % 6 = 3
+    assert plots.colour("other_method") == "#8c564b"  # crc32 % 6 = 2
 
 
 def test_step_labels():
