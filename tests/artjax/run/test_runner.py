@@ -120,11 +120,30 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
 
 
 def test_resumed_run_keeps_going_with_jax(tmp_path):
-    # load_run gives back the stacked state of every seed.
-    out = tmp_path / "run"
-    launch.train(tiny_config(out, total_steps=128 * 2), progress=False)
-    cfg, trainer, env, state = launch.open_run(out)
+    """load_run gives back the stacked state of every seed where the run stopped, and a
+    jitted chunk from it continues the run: the next updates' metrics are those the
+    runner wrote for a run trained that far in one go."""
+    short, long = tmp_path / "short", tmp_path / "long"
+    launch.train(tiny_config(short, total_steps=128 * 2), progress=False)  # one chunk
+    launch.train(tiny_config(long, total_steps=128 * 4), progress=False)  # two chunks
+    cfg, trainer, env, state = launch.open_run(short)
     assert jax.tree.leaves(state.params)[0].shape[0] == 2
+    np.testing.assert_array_equal(state.update, [2, 2])
+    np.testing.assert_array_equal(state.env_steps, [256, 256])
+    first = jax.tree.leaves(state.params)[0]
+    assert not np.array_equal(first[0], first[1])  # two seeds, two students
+    env_params = env.task(cfg.task)
+    state, metrics = jax.jit(jax.vmap(trainer.run_chunk, in_axes=(0, None)))(state,
+                                                                             env_params)
+    np.testing.assert_array_equal(state.update, [4, 4])
+    rows = [json.loads(line) for line in open(long / "metrics.jsonl")]
+    later = {(r["seed"], r["update"]): r for r in rows if r.get("update", 0) > 2}
+    assert len(later) == 4
+    for seed in (0, 1):
+        for i, update in enumerate((3, 4)):
+            for name in ("total_loss", "entropy", "kl"):
+                np.testing.assert_allclose(float(metrics[name][seed, i]),
+                                           later[(seed, update)][name], rtol=1e-4, atol=1e-6)
 
 
 def test_checkpoints_wait_for_their_minimum_interval_but_the_last_chunk_always_saves(tmp_path):
