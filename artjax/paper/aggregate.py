@@ -1,20 +1,30 @@
 """Aggregates over seeds and environments: interquartile means with stratified bootstrap
-confidence intervals (Agarwal et al. 2021, the `rliable` method, written out here).
+confidence intervals (Agarwal et al. 2021), computed with their library, `rliable`.
 
 With few seeds per env the mean is at the mercy of one seed and the median throws most of
 them away; the interquartile mean (IQM: the mean of the middle 50% of the pooled scores,
-`scipy.stats.trim_mean(x, 0.25)`) is between the two. Its CI resamples seeds *within* each
-env (stratified), so every resample keeps every env.
+`rliable.metrics.aggregate_iqm`, i.e. `scipy.stats.trim_mean(x, 0.25)`) is between the two.
+Its CI (`rliable.library.get_interval_estimates`, percentile method) resamples seeds
+*within* each env (stratified), so every resample keeps every env.
 
 Scores from different envs are put on one scale first: `normalise` maps a method's score
 to the share of the gap closed between learning alone (no advice, 0) and the ideal
 teacher's return (1).
+
+Reproducibility: rliable 1.2.0's bootstraps draw their resamples from NumPy's global
+generator (`np.random.choice` in `StratifiedBootstrap.update_indices`), not from the
+`random_state` they accept (that only reaches `arch`, which then warns it is deprecated).
+So `seed` here seeds the global generator for the one call and restores its state after
+(`_global_numpy_seed`): the same input gives the same CI, and the caller's global stream is
+left as it was. Not thread-safe. rliable is imported inside the functions: it pulls in
+arch, statsmodels and pandas (about 2 s), and every `artjax` command imports this module.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -23,14 +33,26 @@ LEVEL = 0.95
 
 
 def iqm(x: np.ndarray) -> float:
-    """Interquartile mean: the mean after cutting the lowest and highest 25% (as
-    `scipy.stats.trim_mean(x, 0.25)`: int(0.25 n) from each end), NaNs dropped."""
-    x = np.sort(np.asarray(x, dtype=float).ravel())
+    """Interquartile mean (`rliable.metrics.aggregate_iqm`: `scipy.stats.trim_mean(x, 0.25)`,
+    int(0.25 n) cut from each end) of the finite values of `x`; NaN if there are none."""
+    from rliable import metrics
+
+    x = np.asarray(x, dtype=float).ravel()
     x = x[np.isfinite(x)]
     if x.size == 0:
         return math.nan
-    cut = int(0.25 * x.size)
-    return float(x[cut:x.size - cut].mean())
+    return float(metrics.aggregate_iqm(x))
+
+
+@contextlib.contextmanager
+def _global_numpy_seed(seed: int) -> Iterator[None]:
+    """Seed `np.random`'s global generator inside the block; put its state back after."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
 
 
 def stratified_bootstrap_ci(
@@ -38,20 +60,37 @@ def stratified_bootstrap_ci(
     n_boot: int = N_BOOT, level: float = LEVEL, seed: int = 0,
 ) -> tuple[float, float, float]:
     """`(point, lo, hi)`: `stat` of the pooled scores of all tasks (one array of seeds per
-    task) and its percentile CI over resamples that draw each task's seeds with replacement
-    from that task alone."""
+    task; non-finite seeds dropped, empty tasks too) and its percentile CI over `n_boot`
+    resamples that draw each task's seeds with replacement from that task alone
+    (`rliable.library.get_interval_estimates`). Tasks with the same number of seeds go in
+    as rliable's (seeds x tasks) matrix (`StratifiedBootstrap`); a ragged set goes in as one
+    (seeds x 1) array per task (`StratifiedIndependentBootstrap`), the same resampling."""
+    from rliable import library
+
     tasks = [np.asarray(t, dtype=float).ravel() for t in per_task]
     tasks = [t[np.isfinite(t)] for t in tasks]
     tasks = [t for t in tasks if t.size]
     if not tasks:
         return math.nan, math.nan, math.nan
-    point = stat(np.concatenate(tasks))
-    rng = np.random.default_rng(seed)
-    boots = np.empty(n_boot)
-    for b in range(n_boot):
-        boots[b] = stat(np.concatenate([t[rng.integers(0, t.size, t.size)] for t in tasks]))
-    lo, hi = np.percentile(boots, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
-    return point, float(lo), float(hi)
+
+    scores: np.ndarray | list[np.ndarray]
+    if len({t.size for t in tasks}) == 1:
+        scores = np.stack(tasks, axis=1)  # (seeds, tasks)
+
+        def func(s: np.ndarray) -> np.ndarray:
+            return np.array([stat(s.ravel())])
+    else:
+        scores = [t[:, None] for t in tasks]
+
+        def func(*s: np.ndarray) -> np.ndarray:
+            return np.array([stat(np.concatenate([a.ravel() for a in s]))])
+
+    with _global_numpy_seed(seed):
+        points, intervals = library.get_interval_estimates(
+            {"scores": scores}, func, method="percentile", reps=n_boot,
+            confidence_interval_size=level)
+    lo, hi = np.asarray(intervals["scores"], dtype=float).ravel()
+    return float(np.ravel(points["scores"])[0]), float(lo), float(hi)
 
 
 def normalise(scores: np.ndarray, zero: float, one: float) -> np.ndarray:
