@@ -152,10 +152,13 @@ def plan(parts: list[str], scale: Scale, out: Path) -> progress.Job:
             comparisons.append((rubble_sweep.ENV, rubble_sweep.METHODS))
         for env, methods in comparisons:
             base = base_config(scale, env, out / env)
-            members = base.seeds * (len(rubble_sweep.TASKS) if part == "fig6" else 1)
+            tasks = len(rubble_sweep.TASKS) if part == "fig6" else 1
             for m in methods:
+                seeds = base.seeds
+                if m in variants.VARIANTS:
+                    seeds = scale.budget(env).variant_overrides.get("seeds", seeds)
                 run_dir = compare.run_dir_of(out / env, m)
-                job.add(run_dir, f"{part} {env}/{m}", env, members * base.run_steps,
+                job.add(run_dir, f"{part} {env}/{m}", env, seeds * tasks * base.run_steps,
                         teachers.is_complete(run_dir))
     return job
 

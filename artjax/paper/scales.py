@@ -83,20 +83,22 @@ def base_config(scale: Scale, env: str, where: Path) -> C.RunConfig:
 #   steps x 20 members: advice to 0 at 240k, one adaptation (at 106k) of TTI 25.
 # - Navigation: 450k student steps, advice to the preset's cut-off at 300k, so that the
 #   paper's claim about the students after advice stops can show. The authors' variant
-#   (their CNN teacher: about 3.5 s per teacher PPO iteration here) adapts with TTI 100
-#   instead of 500.
-# - USAR's authors' variant: their shipped M is not refit on D_T + D_S after each E (the
-#   refit of their CNN M costs tens of minutes a run here; at lr 1e-5 it moves M little).
+#   (their CNN teacher: seconds per teacher PPO iteration here) trains 3 seeds and adapts
+#   with TTI 100 instead of 500 (5 seeds at TTI 100 took 18 minutes on a shared machine).
+# - USAR's authors' variant: 3 seeds (their CNN teacher advises every student step to the
+#   cut-off), and their shipped M is not refit on D_T + D_S after each E (the refit of their
+#   CNN M costs tens of minutes a run here; at lr 1e-5 it moves M little).
 # - Pacman: 300k student steps, 1M-step teachers.
 # - Teachers' evaluations 100 episodes, Skiing's 30 (1500-step episodes on the emulators);
 #   the authors' policies 50 episodes each.
 CPU = Scale(
     episodes=100, seeds=5, devices=2, reference_episodes=50, sweep_episodes=1000,
     envs={
-        "navigation": EnvBudget(450_000, variant_overrides={"adapt.iterations": 100}),
+        "navigation": EnvBudget(450_000, variant_overrides={"adapt.iterations": 100,
+                                                            "seeds": 3}),
         "usar": EnvBudget(1_000_000, 3_000_000, overrides={
             "advice.cutoff": 800_000, "advice.adr": 0.9999976, "adapt.iterations": 35},
-            variant_overrides={"reward_model.refit_m": False}),
+            variant_overrides={"reward_model.refit_m": False, "seeds": 3}),
         "pacman": EnvBudget(300_000, 1_000_000),
         "skiing": EnvBudget(100_000, 200_000, seeds=2, episodes=30, overrides={
             "advice.burn_in": 15_000, "advice.adr": 0.99997109, "advice.cutoff": 83_000,

@@ -143,9 +143,10 @@ def test_reproduce_runs_the_authors_variant_where_they_shipped_teachers(tmp_path
     assert "art_authors" not in by_env["skiing"]
     # the scale's cost cuts apply to the variants only, on top of the variant's overrides
     cuts = scales.CPU.budget("navigation").variant_overrides
-    assert cuts == {"adapt.iterations": 100}
+    assert cuts == {"adapt.iterations": 100, "seeds": 3}
     base = scales.base_config(scales.CPU, "navigation", tmp_path)
     assert base.total_steps > base.advice.cutoff  # the students go on after advice stops
     variant = compare.method_config(base, "art_authors", tmp_path, cuts)
     assert variant.adapt.iterations == 100 and variant.reward_model.recipe == "authors"
+    assert variant.seeds == 3 and base.seeds == 5
     assert compare.method_config(base, "art", tmp_path, cuts).adapt.iterations == 500
