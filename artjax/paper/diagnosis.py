@@ -11,8 +11,10 @@ These decide which ingredient a failing claim hinges on:
 - the teacher does not improve and started at about 0 on the target: the source teacher
   (the student's data hold no target reward for E to learn);
 - the teacher does not improve otherwise: the adaptation (it moved, KL given, without gain);
-- the teacher improves but the student does not beat the non-adaptive one: the schedule
-  (the adapted teacher advises too late or too little to show in the AUC).
+- the teacher improves on average but some seeds' teachers end worse: the reward model on
+  those seeds;
+- the teacher improves on every seed but the student does not beat the non-adaptive one:
+  the schedule (the adapted teacher advises too late or too little to show in the AUC).
 """
 
 from __future__ import annotations
@@ -34,9 +36,16 @@ def _ci(stat) -> str:
     return f"{stat['mean']:.3f} [{stat['lo']:.3f}, {stat['hi']:.3f}]"
 
 
+def _worse_seeds(before, after) -> tuple[int, int]:
+    """(seeds whose teacher ends below where it started, seeds) from the per-seed values."""
+    b, a = (before or {}).get("per_seed") or [], (after or {}).get("per_seed") or []
+    return sum(x < y for x, y in zip(a, b)), min(len(a), len(b))
+
+
 def hinge(label: str, diagnostics: list[dict], teacher_worse: bool,
-          student_beats: bool) -> str | None:
-    """The sentence for `label`'s failing claims (None where both hold or nothing ran)."""
+          student_beats: bool, student=None, non_adaptive=None) -> str | None:
+    """The sentence for `label`'s failing claims (None where both hold or nothing ran);
+    `student` and `non_adaptive` are the two students' AUC statistics, where known."""
     if not diagnostics or (not teacher_worse and student_beats):
         return None
     first, last = diagnostics[0], diagnostics[-1]
@@ -60,6 +69,17 @@ def hinge(label: str, diagnostics: list[dict], teacher_worse: bool,
                     f"(KL {kl:.3f} from its start).")
         return (f"{moves}: it hinges on the adaptation, which moves the teacher (KL "
                 f"{kl:.3f} from its start) without gain on the target.")
-    return (f"{moves}, yet its student does not beat the non-adaptive one: it hinges on the "
-            "schedule (the adapted teacher advises too late or too little to show in the "
-            "AUC).")
+    aucs = ""
+    if student and non_adaptive:
+        ahead = _mean(student) > _mean(non_adaptive)
+        aucs = (f" (AUC {_ci(student)} against {_ci(non_adaptive)}: "
+                + ("ahead, within the CIs)" if ahead else "not ahead)"))
+    worse, n = _worse_seeds(before, after)
+    if worse:
+        return (f"{moves}, yet its student does not beat the non-adaptive one{aucs}: {worse} "
+                f"of {n} seeds' teachers end below where they started, so it hinges on the "
+                "reward model on those seeds (the spurious reward they collect: "
+                f"{_ci(spur)} an episode over all seeds).")
+    return (f"{moves} on every seed, yet its student does not beat the non-adaptive "
+            f"one{aucs}: it hinges on the schedule (the adapted teacher advises too late or "
+            "too little to show in the AUC).")

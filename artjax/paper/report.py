@@ -123,7 +123,8 @@ def hinges(out: Path) -> list[str]:
             worse = _below(d[-1]["teacher_target_return_after"],
                            d[0]["teacher_target_return_before"])
             non = _auc(table, non_method if non_method in table["methods"] else "non_adaptive")
-            s = diagnosis.hinge(label, d, worse, _below(non, _auc(table, method)))
+            art = _auc(table, method)
+            s = diagnosis.hinge(label, d, worse, _below(non, art), art, non)
             if s:
                 sentences.append(f"{env}: {s}")
     return sentences

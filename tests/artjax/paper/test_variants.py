@@ -89,6 +89,12 @@ def test_each_failing_adaptation_names_the_ingredient_it_hinges_on():
     assert "hinges on the adaptation" in diagnosis.hinge("ART", drifts, False, False)
     late = _diag((0.1, 0.05, 0.15), (0.6, 0.3, 0.8))
     assert "hinges on the schedule" in diagnosis.hinge("ART", late, False, False)
+    one_farms = _diag((0.11, 0.08, 0.17), (0.63, 0.34, 0.80), (1.1, 0.0, 3.0))
+    one_farms[0]["teacher_target_return_before"]["per_seed"] = [0.23, 0.10, 0.08, 0.07, 0.10]
+    one_farms[0]["teacher_target_return_after"]["per_seed"] = [0.06, 0.75, 0.84, 0.76, 0.76]
+    said = diagnosis.hinge("ART", one_farms, False, False, _stat(0.73, 0.63, 0.79),
+                           _stat(0.63, 0.62, 0.65))
+    assert "1 of 5 seeds' teachers end below" in said and "ahead, within the CIs" in said
     assert diagnosis.hinge("ART", late, False, True) is None  # both claims hold
     assert diagnosis.hinge("ART", [], True, False) is None  # nothing ran
 
