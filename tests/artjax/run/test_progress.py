@@ -50,9 +50,15 @@ def test_reproduce_plans_each_run_at_the_steps_it_takes(tmp_path):
     scale = scales.SCALES["cpu"]
     job = reproduce.plan(["fig11", "fig3"], scale, tmp_path)
     uneven = 0
+    variants = 0
     for run in job.runs.values():
-        env = run.label.split()[1].split("/")[0]
+        env, method = run.label.split()[1].split("/")
         base = scales.base_config(scale, env, tmp_path / env)
-        assert run.member_steps == base.seeds * base.run_steps
+        seeds = base.seeds
+        if method.endswith("_authors"):  # the authors' variant: the scale's own seeds
+            seeds = scale.budget(env).variant_overrides.get("seeds", seeds)
+            variants += seeds != base.seeds
+        assert run.member_steps == seeds * base.run_steps, run.label
         uneven += base.run_steps != base.total_steps
     assert uneven  # at least one run whose total steps are not whole chunks
+    assert variants  # and one with fewer seeds than its comparison
