@@ -58,8 +58,9 @@ def _stat(results: dict, method: str, key: str) -> dict | None:
     return s.get(key) if s else None
 
 
-def summarise(where: Path, env: str, rows: list[str]) -> dict:
-    """Each row's diagnostics and students, read from its compare directory."""
+def summarise(where: Path, env: str, rows: list[str], extra: dict | None = None) -> dict:
+    """Each row's diagnostics and students, read from its compare directory; `extra`:
+    the `--set` overrides per row, recorded with the row's own."""
     table = {}
     for row in rows:
         path = where / row / "results.json"
@@ -67,7 +68,7 @@ def summarise(where: Path, env: str, rows: list[str]) -> dict:
             continue
         res = json.loads(path.read_text())
         diags = res.get("adaptation_diagnostics", {}).get("art", [])
-        entry = {"overrides": variants.overrides(env, row),
+        entry = {"overrides": {**variants.overrides(env, row), **(extra or {}).get(row, {})},
                  "teachers": res.get("teachers"), "teacher_dirs": res.get("teacher_dirs")}
         if diags:
             entry["before"] = diags[0]["teacher_target_return_before"]
@@ -180,7 +181,7 @@ def main(argv=None) -> int:
     ref_file = refs_dir / "results.json"
     ref = json.loads(ref_file.read_text()) if ref_file.exists() else {}
     reference = {m: _stat(ref, m, "auc") for m in ("no_advice", "ideal")}
-    table = summarise(where, args.env, rows)
+    table = summarise(where, args.env, rows, extra)
     (where / "ablation.json").write_text(json.dumps(
         {"env": args.env, "seeds": base.seeds, "total_steps": base.total_steps,
          "reference": reference, "rows": table, "wall_s": time.perf_counter() - t0},
