@@ -39,7 +39,7 @@ def _ci(stat) -> str:
 def _worse_seeds(before, after) -> tuple[int, int]:
     """(seeds whose teacher ends below where it started, seeds) from the per-seed values."""
     b, a = (before or {}).get("per_seed") or [], (after or {}).get("per_seed") or []
-    return sum(x < y for x, y in zip(a, b)), min(len(a), len(b))
+    return sum(x < y for x, y in zip(a, b, strict=False)), min(len(a), len(b))
 
 
 def hinge(label: str, diagnostics: list[dict], teacher_worse: bool,

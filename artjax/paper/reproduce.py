@@ -62,17 +62,25 @@ COMPARE_PARTS: dict[str, tuple[Comparison, ...]] = {
 }
 
 
+def methods_at(c: Comparison, scale: Scale) -> list[str]:
+    """`c.methods` as the scale runs them: without the authors' variants where the scale's
+    budget for the env leaves them out (`EnvBudget.authors_variant`)."""
+    keep = scale.budget(c.env).authors_variant
+    return [m for m in c.methods if keep or m not in variants.VARIANTS]
+
+
 def run_comparison(part: str, c: Comparison, scale: Scale, out: Path, log=print) -> None:
     """`c.methods` on `c.env` (finished runs, e.g. of another part, are skipped), then the
     part's figure and table."""
     where = out / c.env
     base = base_config(scale, c.env, where)
-    log(f"[{part}] {c.env}: {', '.join(c.methods)}, {base.seeds} seeds x "
+    methods = methods_at(c, scale)
+    log(f"[{part}] {c.env}: {', '.join(methods)}, {base.seeds} seeds x "
         f"{base.total_steps:,} steps")
-    compare.run_methods(C.validate(base), list(c.methods), where,
+    compare.run_methods(C.validate(base), methods, where,
                         log=lambda s: log(f"[{part}/{c.env}] {s}"),
                         variant_overrides=scale.budget(c.env).variant_overrides)
-    compare.report(base, list(c.methods), where, episodes=scale.episodes_of(c.env),
+    compare.report(base, methods, where, episodes=scale.episodes_of(c.env),
                    figure=c.figure, advice_figure=c.advice_figure, table=c.table)
 
 
@@ -147,7 +155,7 @@ def plan(parts: list[str], scale: Scale, out: Path) -> progress.Job:
     """Every run the parts train, for the job's progress line."""
     job = progress.Job()
     for part in parts:
-        comparisons = [(c.env, c.methods) for c in COMPARE_PARTS.get(part, ())]
+        comparisons = [(c.env, methods_at(c, scale)) for c in COMPARE_PARTS.get(part, ())]
         if part == "fig6":
             comparisons.append((rubble_sweep.ENV, rubble_sweep.METHODS))
         for env, methods in comparisons:

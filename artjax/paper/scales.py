@@ -27,6 +27,7 @@ class EnvBudget:
     # dotted fields for the authors' variants only (`variants.VARIANTS`), where their costs
     # need scaling at this scale
     variant_overrides: dict[str, Any] = field(default_factory=dict)
+    authors_variant: bool = True  # False: the comparisons leave the authors' variants out
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,11 @@ def base_config(scale: Scale, env: str, where: Path) -> C.RunConfig:
 #   paper's claim about the students after advice stops can show. The authors' variant
 #   (their CNN teacher: seconds per teacher PPO iteration here) trains 3 seeds and adapts
 #   with TTI 100 instead of 500 (5 seeds at TTI 100 took 18 minutes on a shared machine).
-# - USAR's authors' variant: 3 seeds (their CNN teacher advises every student step to the
-#   cut-off), and their shipped M is not refit on D_T + D_S after each E (the refit of their
-#   CNN M costs tens of minutes a run here; at lr 1e-5 it moves M little).
+# - USAR's authors' variant is left out at the cpu scales: with their shipped CNN M one
+#   adaptation of 5 seeds ran over 25 minutes here without finishing (the CNN scores every
+#   teacher step). Where it runs: 3 seeds (their CNN teacher advises every student step to
+#   the cut-off), and the shipped M is not refit on D_T + D_S after each E (the refit of
+#   their CNN M costs tens of minutes a run here; at lr 1e-5 it moves M little).
 # - Pacman: 300k student steps, 1M-step teachers.
 # - Teachers' evaluations 100 episodes, Skiing's 30 (1500-step episodes on the emulators);
 #   the authors' policies 50 episodes each.
@@ -98,7 +101,8 @@ CPU = Scale(
                                                             "seeds": 3}),
         "usar": EnvBudget(1_000_000, 3_000_000, overrides={
             "advice.cutoff": 800_000, "advice.adr": 0.9999976, "adapt.iterations": 35},
-            variant_overrides={"reward_model.refit_m": False, "seeds": 3}),
+            variant_overrides={"reward_model.refit_m": False, "seeds": 3},
+            authors_variant=False),
         "pacman": EnvBudget(300_000, 1_000_000),
         "skiing": EnvBudget(100_000, 200_000, seeds=2, episodes=30, overrides={
             "advice.burn_in": 15_000, "advice.adr": 0.99997109, "advice.cutoff": 83_000,
@@ -116,7 +120,8 @@ CPU_LONG = Scale(
     envs={
         "navigation": EnvBudget(450_000, variant_overrides={"adapt.iterations": 200}),
         "usar": EnvBudget(1_500_000, 3_000_000, overrides={"adapt.iterations": 50},
-                          variant_overrides={"reward_model.refit_m": False}),
+                          variant_overrides={"reward_model.refit_m": False},
+                          authors_variant=False),
         "pacman": EnvBudget(300_000, 1_000_000),
         "skiing": EnvBudget(150_000, 250_000, seeds=2, overrides={
             "advice.burn_in": 15_000, "advice.adr": 0.999982, "advice.cutoff": 125_000,

@@ -147,6 +147,12 @@ def test_reproduce_runs_the_authors_variant_where_they_shipped_teachers(tmp_path
     for env in ("usar", "pacman", "navigation"):
         assert by_env[env][-2:] == ("art_authors", "non_adaptive_authors"), env
     assert "art_authors" not in by_env["skiing"]
+    # as the cpu scale runs them: USAR's variant left out (its cost), navigation's kept
+    usar3 = next(c for c in reproduce.COMPARE_PARTS["fig3"] if c.env == "usar")
+    assert "art_authors" not in reproduce.methods_at(usar3, scales.CPU)
+    assert "art_authors" in reproduce.methods_at(usar3, scales.PAPER)
+    nav = reproduce.COMPARE_PARTS["fig11"][0]
+    assert reproduce.methods_at(nav, scales.CPU)[-1] == "non_adaptive_authors"
     # the scale's cost cuts apply to the variants only, on top of the variant's overrides
     cuts = scales.CPU.budget("navigation").variant_overrides
     assert cuts == {"adapt.iterations": 100, "seeds": 3}
