@@ -312,10 +312,18 @@ def predict(net, params: Any, obs: jax.Array, action: jax.Array, block: int = 0)
     """`net.apply(params, obs, action)` over a leading sample axis, `block` samples at a
     time (`lax.map`) where `block` > 0 and smaller than the batch: a convolutional M over
     all of D_T or D_S at once holds every sample's activations (tens of GB for USAR's)."""
-    if not block or obs.shape[0] <= block:
+    n = obs.shape[0]
+    if not block or n <= block:
         return net.apply(params, obs, action)
-    one = lambda x: net.apply(params, x[0][None], x[1][None])[0]  # noqa: E731
-    return jax.lax.map(one, (obs, action), batch_size=block)
+    # Whole blocks through the network as it is (`lax.map`'s own `batch_size` vmaps a
+    # one-sample apply instead: 9x slower a sample for the authors' CNN here).
+    count = -(-n // block)
+    pad = count * block - n
+    obs_b = jnp.pad(obs, [(0, pad)] + [(0, 0)] * (obs.ndim - 1)).reshape(
+        (count, block, *obs.shape[1:]))
+    act_b = jnp.pad(action, (0, pad)).reshape((count, block))
+    out = jax.lax.map(lambda x: net.apply(params, x[0], x[1]), (obs_b, act_b))
+    return out.reshape(-1)[:n]
 
 
 def scores(net, params: Any, samples: Samples, valid: jax.Array | None = None,
