@@ -315,8 +315,7 @@ def predict(net, params: Any, obs: jax.Array, action: jax.Array, block: int = 0)
     n = obs.shape[0]
     if not block or n <= block:
         return net.apply(params, obs, action)
-    # Whole blocks through the network as it is (`lax.map`'s own `batch_size` vmaps a
-    # one-sample apply instead: 9x slower a sample for the authors' CNN here).
+    # Whole blocks through the network as it is, padded to a multiple of `block`.
     count = -(-n // block)
     pad = count * block - n
     obs_b = jnp.pad(obs, [(0, pad)] + [(0, 0)] * (obs.ndim - 1)).reshape(
