@@ -30,7 +30,8 @@ def _mean(stat) -> float:
     return math.nan if not stat else float(stat.get("mean", math.nan))
 
 
-def _ci(stat) -> str:
+def fmt_stat(stat) -> str:
+    """A statistic as "mean [lo, hi]" (3 decimals), "n/a" where it is missing or NaN."""
     if not stat or not math.isfinite(stat.get("mean", math.nan)):
         return "n/a"
     return f"{stat['mean']:.3f} [{stat['lo']:.3f}, {stat['hi']:.3f}]"
@@ -51,15 +52,16 @@ def hinge(label: str, diagnostics: list[dict], teacher_worse: bool,
     first, last = diagnostics[0], diagnostics[-1]
     before, after = first["teacher_target_return_before"], last["teacher_target_return_after"]
     spur = last.get("spurious_reward")
-    moves = f"{label}'s teacher goes {_ci(before)} -> {_ci(after)} on the true target reward"
+    moves = (f"{label}'s teacher goes {fmt_stat(before)} -> {fmt_stat(after)} on the true "
+             "target reward")
     if teacher_worse:
         if spur and spur.get("lo", 0.0) > 0:
             m, e = _mean(last.get("spurious_reward_m")), _mean(last.get("spurious_reward_e"))
             part = "M" if abs(m) >= abs(e) else "E"
-            return (f"{moves} while collecting {_ci(spur)} adapted reward an episode where "
+            return (f"{moves} while collecting {fmt_stat(spur)} adapted reward an episode where "
                     f"the true reward is 0 (M {m:.3f}, E {e:.3f}): it hinges on the reward "
                     f"model, whose {part} pays off the data and the teacher's PPO farms it.")
-        return (f"{moves} without spurious reward ({_ci(spur)} an episode): it hinges on "
+        return (f"{moves} without spurious reward ({fmt_stat(spur)} an episode): it hinges on "
                 "the reward model missing real rewards (false negatives of M + E).")
     kl = _mean(last.get("teacher_kl_from_start"))
     if _mean(after) <= _mean(before) or not math.isfinite(_mean(after)):
@@ -72,14 +74,14 @@ def hinge(label: str, diagnostics: list[dict], teacher_worse: bool,
     aucs = ""
     if student and non_adaptive:
         ahead = _mean(student) > _mean(non_adaptive)
-        aucs = (f" (AUC {_ci(student)} against {_ci(non_adaptive)}: "
+        aucs = (f" (AUC {fmt_stat(student)} against {fmt_stat(non_adaptive)}: "
                 + ("ahead, within the CIs)" if ahead else "not ahead)"))
     worse, n = _worse_seeds(before, after)
     if worse:
         return (f"{moves}, yet its student does not beat the non-adaptive one{aucs}: {worse} "
                 f"of {n} seeds' teachers end below where they started, so it hinges on the "
                 "reward model on those seeds (the spurious reward they collect: "
-                f"{_ci(spur)} an episode over all seeds).")
+                f"{fmt_stat(spur)} an episode over all seeds).")
     return (f"{moves} on every seed, yet its student does not beat the non-adaptive "
             f"one{aucs}: it hinges on the schedule (the adapted teacher advises too late or "
             "too little to show in the AUC).")

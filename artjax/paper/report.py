@@ -11,12 +11,12 @@ the compare tables (a difference "holds" only when the CIs do not overlap).
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
 from artjax.paper import aggregate, diagnosis, plots
+from artjax.paper.diagnosis import fmt_stat
 
 ENVS = ("usar", "pacman", "skiing", "navigation")
 # (env, figure stem, what it shows); the table of the same stem is OUT/ENV/STEM.md
@@ -59,12 +59,6 @@ def _auc(table: dict, method: str):
     return None if s is None else s["auc"]
 
 
-def _fmt_stat(stat) -> str:
-    if stat is None or not math.isfinite(stat.get("mean", math.nan)):
-        return "n/a"
-    return f"{stat['mean']:.3f} [{stat['lo']:.3f}, {stat['hi']:.3f}]"
-
-
 def _below(a, b) -> bool:
     """a's CI entirely below b's."""
     return a is not None and b is not None and a["hi"] < b["lo"]
@@ -94,7 +88,7 @@ def _adaptation_claims(env: str, table: dict | None) -> list[tuple[str, str, str
         before = d[0]["teacher_target_return_before"] if d else None
         after = d[-1]["teacher_target_return_after"] if d else None
         rows.append((f"{env}: {label}'s adapted teacher no worse on the true target reward",
-                     f"before {_fmt_stat(before)}, after {_fmt_stat(after)}",
+                     f"before {fmt_stat(before)}, after {fmt_stat(after)}",
                      NOT_RUN if not d else (FAILS if _below(after, before) else HOLDS),
                      "holds unless the CI after the last adaptation is entirely below the "
                      "one before the first"))
@@ -102,7 +96,7 @@ def _adaptation_claims(env: str, table: dict | None) -> list[tuple[str, str, str
             _auc(table, "non_adaptive")
         art = _auc(table, method)
         rows.append((f"{env}: {label}'s student beats the non-adaptive teacher's",
-                     f"AUC {_fmt_stat(art)}, non-adaptive {_fmt_stat(non)}",
+                     f"AUC {fmt_stat(art)}, non-adaptive {fmt_stat(non)}",
                      HOLDS if _below(non, art) else FAILS,
                      "holds if the non-adaptive AUC CI is entirely below"))
     return rows
@@ -145,7 +139,7 @@ def _after_advice_claim(out: Path) -> tuple[str, str, str, str] | None:
         return (claim, f"advice lasts the whole run ({total:,} steps)", NA, rule)
     non, none = (table["methods"].get(m, {}).get("final") for m in ("non_adaptive",
                                                                     "no_advice"))
-    return (claim, f"final return non-adaptive {_fmt_stat(non)}, no advice {_fmt_stat(none)} "
+    return (claim, f"final return non-adaptive {fmt_stat(non)}, no advice {fmt_stat(none)} "
             f"(advice stops at {cutoff:,} of {total:,} steps)",
             NOT_RUN if non is None or none is None else (FAILS if _below(non, none) else HOLDS),
             rule)
@@ -168,16 +162,16 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
                                                        "no_advice"))
         verdict = HOLDS if (_overlap(art, ideal) or not _below(art, ideal)) else FAILS
         rows.append((f"{env}: ART near the ideal teacher's student (Fig. 3)",
-                     f"AUC ART {_fmt_stat(art)}, ideal {_fmt_stat(ideal)}", verdict,
+                     f"AUC ART {fmt_stat(art)}, ideal {fmt_stat(ideal)}", verdict,
                      "holds if ART's AUC CI is not entirely below ideal's"))
         verdict = HOLDS if _below(none, art) else FAILS
-        rows.append((f"{env}: ART better than no advice", f"AUC ART {_fmt_stat(art)}, no "
-                     f"advice {_fmt_stat(none)}", verdict,
+        rows.append((f"{env}: ART better than no advice", f"AUC ART {fmt_stat(art)}, no "
+                     f"advice {fmt_stat(none)}", verdict,
                      "holds if no advice's AUC CI is entirely below ART's"))
         if env in ("navigation", "pacman"):
             verdict = HOLDS if _below(non, none) else FAILS
             rows.append((f"{env}: the non-adaptive teacher harms the student",
-                         f"AUC non-adaptive {_fmt_stat(non)}, no advice {_fmt_stat(none)}",
+                         f"AUC non-adaptive {fmt_stat(non)}, no advice {fmt_stat(none)}",
                          verdict, "holds if non-adaptive's AUC CI is entirely below no "
                          "advice's"))
     after_advice = _after_advice_claim(out)
@@ -210,8 +204,8 @@ def claims(out: Path) -> list[tuple[str, str, str, str]]:
         art, joint, non = (_auc(t, m) for m in ("art", "art_joint", "non_adaptive"))
         ok = joint is not None and not _below(art, joint) and not _below(joint, non)
         rows.append((f"{env}: joint-data model between non-adaptive and ART (Fig. 12)",
-                     f"AUC non-adaptive {_fmt_stat(non)}, art_joint {_fmt_stat(joint)}, "
-                     f"ART {_fmt_stat(art)}", HOLDS if ok else FAILS,
+                     f"AUC non-adaptive {fmt_stat(non)}, art_joint {fmt_stat(joint)}, "
+                     f"ART {fmt_stat(art)}", HOLDS if ok else FAILS,
                      "holds if art_joint's CI is not entirely above ART's nor entirely "
                      "below non-adaptive's"))
     rows += _rubble_claims(out)
@@ -244,8 +238,8 @@ def _rubble_claims(out: Path) -> list:
     rows = []
     for other, what in (("no_advice", "no advice"), ("non_adaptive", "the non-adaptive teacher")):
         ok = all(_below(per[k][other]["auc"], per[k]["art"]["auc"]) for k in moderate)
-        ours = "; ".join(f"{k.split('_')[1]}: ART {_fmt_stat(per[k]['art']['auc'])}, {other} "
-                         f"{_fmt_stat(per[k][other]['auc'])}" for k in moderate)
+        ours = "; ".join(f"{k.split('_')[1]}: ART {fmt_stat(per[k]['art']['auc'])}, {other} "
+                         f"{fmt_stat(per[k][other]['auc'])}" for k in moderate)
         rows.append((f"{name}: ART's students learn faster than with {what} at rubble 0.5 "
                      "and 0.25 (Fig. 6)", f"AUC {ours}", HOLDS if ok else FAILS,
                      f"holds if {other}'s AUC CI is entirely below ART's at both"))
